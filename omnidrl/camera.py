@@ -369,8 +369,10 @@ def load_calibration(
         raise FileNotFoundError(f"calibration file not found: {path}")
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error as exc:
-        raise CalibrationError(f"{path}: not a readable OpenCV FileStorage file ({exc.err})") from None
+    except (cv2.error, SystemError) as exc:
+        # the binding reports a malformed file as a SystemError whose cause is the cv2.error
+        cause = exc if isinstance(exc, cv2.error) else exc.__cause__
+        raise CalibrationError(f"{path}: not a readable OpenCV FileStorage file ({getattr(cause, 'err', cause)})") from None
     if not fs.isOpened():
         raise CalibrationError(f"{path}: not a readable OpenCV FileStorage file")
     try:
@@ -382,7 +384,13 @@ def load_calibration(
                     values[name] = None
                     continue
                 raise CalibrationError(f"{path}: missing field '{name}'")
-            values[name] = node.mat() if node.isMap() else node.real()
+            # FileNode.real() of a string or sequence is DBL_MAX, not an error: test the type first
+            if node.isMap():
+                values[name] = node.mat()
+            elif node.isReal() or node.isInt():
+                values[name] = node.real()
+            else:
+                values[name] = None
             if values[name] is None:
                 raise CalibrationError(f"{path}: field '{name}' is not a number or matrix")
     finally:
@@ -398,7 +406,7 @@ def load_calibration(
             np.asarray(values["camera_matrix"], dtype=np.float64),
             D,
             float(xi[0]),
-            (int(values["image_width"]), int(values["image_height"])),
+            (values["image_width"], values["image_height"]),  # from_opencv rejects non-integers
             values["camera_from_world"],
             dtype=dtype,
             device=device,

@@ -19,6 +19,8 @@ so they are exact up to the pixel sampling whatever the distortion.
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -286,6 +288,15 @@ def _plane_polygon_area(camera: UnifiedCamera, origin: Tensor, m: Tensor, e1: Te
 def box_iou(camera: UnifiedCamera, box_a: Tensor, box_b: Tensor, samples_per_edge: int = 12) -> Tensor:
     """IoU ``(...)`` of the projected image regions of boxes ``(..., 5)`` (the paper's IoU).
 
+    See :func:`box_overlap` for how the areas are measured.
+    """
+    inter, area_a, area_b = box_overlap(camera, box_a, box_b, samples_per_edge)
+    return inter / (area_a + area_b - inter).clamp_min(1e-12)
+
+
+def box_overlap(camera: UnifiedCamera, box_a: Tensor, box_b: Tensor, samples_per_edge: int = 12) -> tuple[Tensor, Tensor, Tensor]:
+    """Pixel areas ``(...)`` of the intersection and of each of two boxes' projected regions.
+
     Areas are measured in pixels, in the image plane (parts beyond the image border
     count), so this is the IoU of the distorted regions as the camera forms them.
     Both rectangles are centrally projected from the viewpoint onto one vertical plane
@@ -331,13 +342,33 @@ def box_iou(camera: UnifiedCamera, box_a: Tensor, box_b: Tensor, samples_per_edg
     area_a = _shoelace(box_outline(camera, box_a, samples_per_edge + 1)).abs()
     area_b = _shoelace(box_outline(camera, box_b, samples_per_edge + 1)).abs()
     inter = _plane_polygon_area(camera, origin, m, e1, poly, samples_per_edge)
-    inter = torch.where(nonempty, torch.minimum(inter, torch.minimum(area_a, area_b)), torch.zeros_like(inter))
-    iou = inter / (area_a + area_b - inter).clamp_min(1e-12)
+    inter = torch.where(nonempty & mappable, torch.minimum(inter, torch.minimum(area_a, area_b)), torch.zeros_like(inter))
     if not bool(mappable.all()):
-        fallback = ~mappable
-        iou = iou.clone()
-        iou[fallback] = box_iou_cells(camera, box_a[fallback], box_b[fallback])
-    return iou
+        # regions can only meet if the boxes' azimuth ranges, seen from the viewpoint, meet
+        fallback = ~mappable & _azimuths_overlap(ca, cb, origin)
+        if bool(fallback.any()):
+            iou = box_iou_cells(camera, box_a[fallback], box_b[fallback])
+            aa, ab = area_a[fallback], area_b[fallback]
+            inter = inter.clone()
+            inter[fallback] = iou * (aa + ab) / (1 + iou)
+    return inter, area_a, area_b
+
+
+def _azimuths_overlap(ca: Tensor, cb: Tensor, origin: Tensor) -> Tensor:
+    """Bool (...): whether the azimuth ranges of two boxes' corners (..., 4, 3) around ``origin`` meet."""
+
+    def interval(c: Tensor) -> tuple[Tensor, Tensor]:
+        d = c[..., :2] - origin[:2]
+        mid = d[..., 0, :] + d[..., 1, :]
+        phi_mid = torch.atan2(mid[..., 1], mid[..., 0])
+        phi = torch.atan2(d[..., 1], d[..., 0])
+        off = torch.remainder(phi - phi_mid[..., None] + math.pi, 2 * math.pi) - math.pi
+        return phi_mid, off.abs().amax(-1)
+
+    pa, ha = interval(ca)
+    pb, hb = interval(cb)
+    gap = (torch.remainder(pa - pb + math.pi, 2 * math.pi) - math.pi).abs()
+    return gap <= ha + hb + 1e-6
 
 
 def box_iou_cells(camera: UnifiedCamera, box_a: Tensor, box_b: Tensor, cells: int = 48) -> Tensor:

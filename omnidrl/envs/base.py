@@ -1,0 +1,413 @@
+"""The machinery shared by the box-search environments: specs, episodes, rewards, starts.
+
+A box-search environment holds ``N`` image slots (``batch_size=[N]``). Each slot shows one
+image and one box; the agent moves the box with eight moves and ends the search with a
+trigger (Caicedo & Lazebnik's formulation, which the paper follows):
+
+- a move's reward is the sign of the IoU change with the target person
+  (+1 better, −1 worse, 0 unchanged);
+- the trigger's reward is ``+trigger_reward`` when IoU ≥ ``iou_threshold``, else
+  ``−trigger_reward`` (τ = 0.6 and η = 10 by default, see the project's paper notes);
+- the target is the person the current box overlaps most (re-chosen after every move);
+- an episode ends on the trigger (``terminated``) or after ``max_steps`` steps
+  (``truncated``). With ``continue_after_trigger`` a correct trigger instead marks that
+  person as found (inhibition of return: found people are no longer targets and their
+  region is blacked out in the image); every trigger restarts the box from a start, and
+  the episode goes on until every person is found.
+
+Subclasses define the box parameterisation: how actions move a box, the IoU, the crop,
+and the start boxes. Observations (all in the root of the TensorDict):
+
+``pixels`` uint8 (N, 3, S, S)
+    the crop the network sees.
+``box`` float32 (N, D)
+    the current box (D = 5 for world boxes, 4 for pixel rectangles).
+``iou`` float32 (N, 1), ``target_box`` float32 (N, D)
+    IoU with, and box of, the target person (0 and the first person when none overlaps).
+``person_coverage`` float32 (N, 1)
+    the largest fraction of any (unfound) person's region that lies inside the box: the
+    privileged label source of the classification branch, not meant as a network input.
+``crop_bounds`` float32 (N, 4)
+    the pixel rectangle (u0, v0, u1, v1) the crop was taken from.
+``image_index`` int64 (N,), ``start_index`` int64 (N,), ``step_count`` int64 (N, 1)
+    which dataset image, which start box, and how many actions so far.
+``action_history`` float32 (N, 9 · L), optional
+    the last L actions, one-hot, newest first.
+``box_features`` float32 (N, F), optional
+    the box normalised to roughly [−1, 1] (subclass-defined).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import Tensor
+from torchrl.data import Bounded, Categorical, Composite, OneHot, Unbounded
+from torchrl.envs import EnvBase
+
+__all__ = ["BoxSearchEnv", "NUM_ACTIONS", "TRIGGER"]
+
+NUM_ACTIONS = 9
+TRIGGER = 8
+
+
+def _check_images(images: Tensor, gt_boxes: Tensor, gt_valid: Tensor, box_dim: int) -> None:
+    if not isinstance(images, Tensor) or images.ndim != 4 or images.shape[1] != 3 or images.dtype != torch.uint8:
+        raise ValueError(f"images must be a uint8 tensor (M, 3, H, W), got {getattr(images, 'dtype', type(images))} {tuple(getattr(images, 'shape', ()))}")
+    m = images.shape[0]
+    if m == 0:
+        raise ValueError("images is empty: the environment needs at least one image")
+    if gt_boxes.ndim != 3 or gt_boxes.shape[0] != m or gt_boxes.shape[2] != box_dim:
+        raise ValueError(f"gt_boxes must have shape ({m}, P, {box_dim}), got {tuple(gt_boxes.shape)}")
+    if gt_valid.shape != gt_boxes.shape[:2] or gt_valid.dtype != torch.bool:
+        raise ValueError(f"gt_valid must be a bool tensor of shape {tuple(gt_boxes.shape[:2])}, got {gt_valid.dtype} {tuple(gt_valid.shape)}")
+    if not torch.isfinite(gt_boxes[gt_valid]).all():
+        raise ValueError("gt_boxes holds non-finite values")
+
+
+class BoxSearchEnv(EnvBase):
+    """Base class of batched box-search environments (see the module docstring).
+
+    Args:
+        images: (M, 3, H, W) uint8 images of the dataset (kept on ``device``).
+        gt_boxes: (M, P, D) ground-truth boxes, padded; ``gt_valid`` (M, P) marks real ones.
+        num_envs: N, the batch size.
+        crop_size: S, the side of the square crop (224 in the paper, 84 for CPU presets).
+        mode: ``"train"`` draws a random image and a random start at each reset;
+            ``"eval"`` walks (image, start) pairs in order (all of them, image-major, or
+            those given to :meth:`set_eval_pairs`), cycling when they run out.
+        train_start: ``"random"`` (uniform boxes), ``"test"`` (a jittered test start) or
+            ``"mixed"`` (half each).
+        history_length: L, the number of past actions in ``action_history`` (0: none).
+        box_features: whether to add ``box_features`` to the observation.
+        step_fraction: α, the size of a move relative to the box (0.2).
+        iou_threshold: τ; trigger_reward: η; max_steps: the truncation limit.
+        continue_after_trigger: inhibition of return (see the module docstring).
+        device, seed: where tensors live; the seed of the env's own generator.
+    """
+
+    box_dim: int = 5
+    action_names: tuple[str, ...] = ()
+
+    def __init__(
+        self,
+        images: Tensor,
+        gt_boxes: Tensor,
+        gt_valid: Tensor,
+        *,
+        num_envs: int = 1,
+        crop_size: int = 84,
+        mode: str = "train",
+        train_start: str = "mixed",
+        history_length: int = 0,
+        box_features: bool = False,
+        step_fraction: float = 0.2,
+        iou_threshold: float = 0.6,
+        trigger_reward: float = 10.0,
+        max_steps: int = 100,
+        continue_after_trigger: bool = False,
+        device: torch.device | str = "cpu",
+        seed: int | None = None,
+    ) -> None:
+        _check_images(images, gt_boxes, gt_valid, self.box_dim)
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if crop_size < 8:
+            raise ValueError(f"crop_size must be >= 8, got {crop_size}")
+        if mode not in ("train", "eval"):
+            raise ValueError(f"mode must be 'train' or 'eval', got {mode!r}")
+        if train_start not in ("random", "test", "mixed"):
+            raise ValueError(f"train_start must be 'random', 'test' or 'mixed', got {train_start!r}")
+        if not 0 < step_fraction < 1:
+            raise ValueError(f"step_fraction must be in (0, 1), got {step_fraction}")
+        if not 0 < iou_threshold <= 1:
+            raise ValueError(f"iou_threshold must be in (0, 1], got {iou_threshold}")
+        if max_steps < 1 or history_length < 0:
+            raise ValueError(f"max_steps must be >= 1 and history_length >= 0, got {max_steps}, {history_length}")
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self.data_images = images.to(self.device)
+        self.data_boxes = gt_boxes.to(self.device, torch.float32)
+        self.data_valid = gt_valid.to(self.device)
+        self.num_envs = num_envs
+        self.crop_size = crop_size
+        self.mode = mode
+        self.train_start = train_start
+        self.history_length = history_length
+        self.use_box_features = box_features
+        self.step_fraction = step_fraction
+        self.iou_threshold = iou_threshold
+        self.trigger_reward = trigger_reward
+        self.max_steps = max_steps
+        self.continue_after_trigger = continue_after_trigger
+        self.rng = torch.Generator(device="cpu")
+        self.rng.manual_seed(0 if seed is None else seed)
+        self._eval_counter = 0
+        self._eval_pairs: Tensor | None = None
+        n, p = num_envs, gt_boxes.shape[1]
+        h, w = images.shape[-2:]
+        dev = self.device
+        # per-slot state
+        self.image_index = torch.zeros(n, dtype=torch.long, device=dev)
+        self.start_index = torch.zeros(n, dtype=torch.long, device=dev)
+        self.box = torch.zeros(n, self.box_dim, device=dev)
+        self.step_count = torch.zeros(n, 1, dtype=torch.long, device=dev)
+        self.history = torch.zeros(n, max(history_length, 1), NUM_ACTIONS, device=dev)
+        self.found = torch.zeros(n, p, dtype=torch.bool, device=dev)
+        self.images = torch.zeros(n, 3, h, w, dtype=torch.uint8, device=dev)
+        self.images_float = torch.zeros(n, 3, h, w, dtype=torch.float32, device=dev)
+        self._make_specs()
+
+    # ------------------------------------------------------------------ subclass hooks
+    @property
+    def num_starts(self) -> int:
+        return self.test_starts().shape[0]
+
+    def test_starts(self) -> Tensor:
+        """(K, D) the evaluation start boxes."""
+        raise NotImplementedError
+
+    def random_boxes(self, n: int) -> Tensor:
+        """(n, D) random training start boxes (drawn with ``self.rng``)."""
+        raise NotImplementedError
+
+    def apply_action(self, box: Tensor, action: Tensor) -> Tensor:
+        """Boxes (..., D) after move ``action`` (...) (the trigger leaves them unchanged), kept valid."""
+        raise NotImplementedError
+
+    def pairwise_overlap(self, box: Tensor, slots: Tensor) -> tuple[Tensor, Tensor]:
+        """IoU and person coverage (len(slots), ..., P) of boxes (len(slots), ..., D) with every
+        person of those slots' images; coverage is the fraction of the person's region inside the box."""
+        raise NotImplementedError
+
+    def pairwise_iou(self, box: Tensor, slots: Tensor) -> Tensor:
+        """IoU (len(slots), ..., P) of boxes (len(slots), ..., D) with every person of those slots' images."""
+        return self.pairwise_overlap(box, slots)[0]
+
+    def crop(self, box: Tensor) -> tuple[Tensor, Tensor]:
+        """The crops (N, 3, S, S) float in [0, 255] of every slot's box (N, D), and their pixel bounds (N, 4)."""
+        raise NotImplementedError
+
+    def normalise_box(self, box: Tensor) -> Tensor:
+        """Box features (N, F) in roughly [−1, 1]."""
+        raise NotImplementedError
+
+    def inhibit(self, slots: Tensor, box: Tensor) -> None:
+        """Black out the region of ``box`` (len(slots), D) in those slots' images."""
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ specs
+    def _make_specs(self) -> None:
+        n, s, d = self.num_envs, self.crop_size, self.box_dim
+        shape = (n,)
+        obs = {
+            "pixels": Bounded(0, 255, shape=(n, 3, s, s), dtype=torch.uint8, device=self.device),
+            "box": Unbounded(shape=(n, d), device=self.device),
+            "iou": Bounded(0.0, 1.0, shape=(n, 1), device=self.device),
+            "person_coverage": Bounded(0.0, 1.0, shape=(n, 1), device=self.device),
+            "target_box": Unbounded(shape=(n, d), device=self.device),
+            "crop_bounds": Unbounded(shape=(n, 4), device=self.device),
+            "image_index": Unbounded(shape=shape, dtype=torch.long, device=self.device),
+            "start_index": Unbounded(shape=shape, dtype=torch.long, device=self.device),
+            "step_count": Unbounded(shape=(n, 1), dtype=torch.long, device=self.device),
+        }
+        if self.history_length:
+            obs["action_history"] = Bounded(0.0, 1.0, shape=(n, NUM_ACTIONS * self.history_length), device=self.device)
+        if self.use_box_features:
+            f = self.normalise_box(self.box).shape[-1]
+            obs["box_features"] = Unbounded(shape=(n, f), device=self.device)
+        self.observation_spec = Composite(obs, shape=shape, device=self.device)
+        self.action_spec = OneHot(NUM_ACTIONS, shape=(n, NUM_ACTIONS), device=self.device)
+        self.reward_spec = Unbounded(shape=(n, 1), device=self.device)
+        self.done_spec = Composite(
+            done=Categorical(2, shape=(n, 1), dtype=torch.bool, device=self.device),
+            terminated=Categorical(2, shape=(n, 1), dtype=torch.bool, device=self.device),
+            truncated=Categorical(2, shape=(n, 1), dtype=torch.bool, device=self.device),
+            shape=shape,
+            device=self.device,
+        )
+
+    # ------------------------------------------------------------------ per-slot views
+    @property
+    def gt_boxes(self) -> Tensor:
+        """(N, P, D) the ground-truth boxes of each slot's image (padding where ``gt_valid`` is False)."""
+        return self.data_boxes[self.image_index]
+
+    @property
+    def gt_valid(self) -> Tensor:
+        """(N, P) bool: which of ``gt_boxes`` are real people."""
+        return self.data_valid[self.image_index]
+
+    # ------------------------------------------------------------------ helpers
+    def _set_seed(self, seed: int | None) -> None:
+        self.rng.manual_seed(0 if seed is None else int(seed))
+
+    def _target(self, box: Tensor, slots: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """IoU (n,) with, and index (n,) of, the best-overlapping unfound person of each slot,
+        and the largest coverage (n,) of any unfound person."""
+        iou, coverage = self.pairwise_overlap(box, slots)
+        usable = self.data_valid[self.image_index[slots]] & ~self.found[slots]
+        iou = torch.where(usable, iou, torch.full_like(iou, -1.0))
+        best, idx = iou.max(-1)
+        coverage = torch.where(usable, coverage, torch.zeros_like(coverage)).amax(-1)
+        return best.clamp_min(0.0), idx, coverage
+
+    def _start_boxes(self, slots: Tensor) -> Tensor:
+        n = slots.numel()
+        starts = self.test_starts().to(self.device)
+        if self.mode == "eval":
+            return starts[self.start_index[slots]]
+        k = torch.randint(0, starts.shape[0], (n,), generator=self.rng).to(self.device)
+        self.start_index[slots] = k
+        jittered = self.jitter(starts[k])
+        if self.train_start == "test":
+            return jittered
+        rand = self.random_boxes(n).to(self.device)
+        if self.train_start == "random":
+            return rand
+        pick = (torch.rand(n, generator=self.rng) < 0.5).to(self.device)[:, None]
+        return torch.where(pick, jittered, rand)
+
+    def jitter(self, box: Tensor) -> Tensor:
+        """Randomly perturbed copies of start boxes (n, D) (for training)."""
+        return box
+
+    def _observe(self, target: tuple[Tensor, Tensor, Tensor] | None = None) -> TensorDict:
+        """The observation of the current boxes; ``target`` from :meth:`_target` if known."""
+        crops, bounds = self.crop(self.box)
+        if target is None:
+            target = self._target(self.box, torch.arange(self.num_envs, device=self.device))
+        iou, idx, coverage = target
+        self._current_iou = iou
+        target = self.data_boxes[self.image_index, idx]
+        out = {
+            "pixels": crops.round().clamp(0, 255).to(torch.uint8),
+            "box": self.box.clone(),
+            "iou": iou[:, None].to(torch.float32),
+            "person_coverage": coverage[:, None].to(torch.float32),
+            "target_box": target.clone(),
+            "crop_bounds": bounds.to(torch.float32),
+            "image_index": self.image_index.clone(),
+            "start_index": self.start_index.clone(),
+            "step_count": self.step_count.clone(),
+        }
+        if self.history_length:
+            out["action_history"] = self.history[:, : self.history_length].flatten(1).clone()
+        if self.use_box_features:
+            out["box_features"] = self.normalise_box(self.box).to(torch.float32)
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+    def _load_slots(self, slots: Tensor) -> None:
+        n = slots.numel()
+        if self.mode == "train":
+            idx = torch.randint(0, self.data_images.shape[0], (n,), generator=self.rng).to(self.device)
+        else:
+            pairs = self.eval_pairs()
+            c = torch.arange(self._eval_counter, self._eval_counter + n) % pairs.shape[0]
+            self._eval_counter += n
+            idx = pairs[c, 0].to(self.device)
+            self.start_index[slots] = pairs[c, 1].to(self.device)
+        self.image_index[slots] = idx
+        self.images[slots] = self.data_images[idx]
+        self.images_float[slots] = self.data_images[idx].to(torch.float32)
+        self.found[slots] = False
+        self.step_count[slots] = 0
+        self.history[slots] = 0
+        self.box[slots] = self._start_boxes(slots).to(self.box.dtype)
+
+    def eval_pairs(self) -> Tensor:
+        """(Q, 2) the (image index, start index) pairs walked by evaluation resets, in order."""
+        if self._eval_pairs is None:
+            m, k = self.data_images.shape[0], self.num_starts
+            img, start = torch.meshgrid(torch.arange(m), torch.arange(k), indexing="ij")
+            self._eval_pairs = torch.stack((img.reshape(-1), start.reshape(-1)), -1)
+        return self._eval_pairs
+
+    def set_eval_pairs(self, pairs: Tensor | None) -> None:
+        """Walk these (Q, 2) (image, start) pairs from the next evaluation reset on (None: all, in order)."""
+        if pairs is not None:
+            pairs = torch.as_tensor(pairs, dtype=torch.long).cpu()
+            if pairs.ndim != 2 or pairs.shape[1] != 2 or pairs.shape[0] == 0:
+                raise ValueError(f"pairs must have shape (Q, 2) with Q >= 1, got {tuple(pairs.shape)}")
+            if (pairs[:, 0] < 0).any() or (pairs[:, 0] >= self.data_images.shape[0]).any():
+                raise ValueError("pairs: image index out of range")
+            if (pairs[:, 1] < 0).any() or (pairs[:, 1] >= self.num_starts).any():
+                raise ValueError("pairs: start index out of range")
+        self._eval_pairs = pairs
+        self._eval_counter = 0
+
+    # ------------------------------------------------------------------ EnvBase API
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask = None
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict.get("_reset").reshape(self.num_envs)
+        slots = torch.arange(self.num_envs, device=self.device)
+        if mask is not None:
+            slots = slots[mask.to(self.device)]
+        if slots.numel():
+            self._load_slots(slots)
+        out = self._observe()
+        false = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device)
+        out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action")
+        if action.shape[-1] == NUM_ACTIONS and action.ndim == 2:
+            action = action.to(torch.float32).argmax(-1)
+        action = action.reshape(self.num_envs).to(self.device)
+        slots = torch.arange(self.num_envs, device=self.device)
+        old_iou = self._current_iou
+        trigger = action == TRIGGER
+        new_box = self.apply_action(self.box, action)
+        new_target = self._target(new_box, slots)
+        new_iou = new_target[0]
+        move_reward = torch.sign(new_iou - old_iou)
+        hit = old_iou >= self.iou_threshold
+        trigger_reward = torch.where(hit, self.trigger_reward, -self.trigger_reward)
+        reward = torch.where(trigger, trigger_reward, move_reward)
+        self.box = torch.where(trigger[:, None], self.box, new_box)
+        self.step_count += 1
+        if self.history_length:
+            self.history = torch.roll(self.history, 1, dims=1)
+            self.history[:, 0] = torch.nn.functional.one_hot(action, NUM_ACTIONS).to(self.history.dtype)
+        terminated = trigger.clone()
+        if self.continue_after_trigger:
+            # every trigger restarts the search; a correct one also marks its person found
+            found_now = trigger & hit
+            if found_now.any():
+                s = slots[found_now]
+                idx = self._target(self.box[s], s)[1]
+                self.found[s, idx] = True
+                self.inhibit(s, self.box[s])
+            if trigger.any():
+                s = slots[trigger]
+                self.box[s] = self._start_boxes(s).to(self.box.dtype)
+            remaining = (self.data_valid[self.image_index] & ~self.found).any(-1)
+            terminated = trigger & ~remaining
+        truncated = (self.step_count.squeeze(-1) >= self.max_steps) & ~terminated
+        out = self._observe() if self.continue_after_trigger else self._observe(new_target)
+        out.update(
+            {
+                "reward": reward[:, None].to(torch.float32),
+                "done": (terminated | truncated)[:, None],
+                "terminated": terminated[:, None],
+                "truncated": truncated[:, None],
+            }
+        )
+        return out
+
+
+def evenly_spaced_angles(k: int, offset: float = 0.0) -> Tensor:
+    """(k,) angles ``offset + 2π i / k`` wrapped to (−π, π]."""
+    a = offset + 2 * math.pi * torch.arange(k, dtype=torch.float32) / k
+    return torch.atan2(torch.sin(a), torch.cos(a))
+
+
+def parse_bounds(name: str, value: Sequence[float]) -> tuple[float, float]:
+    lo, hi = (float(v) for v in value)
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
+        raise ValueError(f"{name} must be (low, high) with 0 < low < high, got {tuple(value)}")
+    return lo, hi

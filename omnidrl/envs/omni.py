@@ -1,0 +1,261 @@
+"""The OmniDRL environment: a world-frame box searched through the distorted image.
+
+The state is the paper's box (ρ, β, z, w, h) of :mod:`omnidrl.geometry` with z fixed on
+the floor (z = 0). The nine actions, in this order (the paper's table):
+
+====  ======  ================================================================
+ 0    ρ+      ρ ← ρ + α·w           (outwards by a fraction of the box's width)
+ 1    ρ−      ρ ← ρ − α·w
+ 2    β+      β ← β + α·Δβ          (Δβ = 2·atan(w / 2ρ), the box's angular width)
+ 3    β−      β ← β − α·Δβ
+ 4    w+      w ← w·(1 + α)
+ 5    w−      w ← w·(1 − α)
+ 6    h+      h ← h·(1 + α)
+ 7    h−      h ← h·(1 − α)
+ 8    trigger the box stays; the episode ends (see :mod:`omnidrl.envs.base`)
+====  ======  ================================================================
+
+α = ``step_fraction`` (0.2, Caicedo & Lazebnik's value). After a move, ρ, w and h are
+clamped to ``rho_bounds``, ``w_bounds`` and ``h_bounds`` and β is wrapped to (−π, π]; a
+move that would leave a corner unimaged by the camera, or make the box wider than
+``max_angular_width`` around the axis, is refused (the box stays, the reward is 0).
+
+Observation ``pixels``: with ``crop_mode="enclosing"`` (the paper's I(·)) the axis-aligned
+rectangle enclosing the box's distorted outline, resized to S×S with kornia's
+``crop_and_resize``; with ``crop_mode="rectified"`` the box's 3D rectangle sampled on an
+S×S lattice through the camera model (``grid_sample``), upright as seen from the axis.
+
+Starts: evaluation uses the paper's test start, ``start_rho`` near the camera centre with
+large fixed ``start_size`` = (w, h) and ``num_starts`` β values evenly covering the circle.
+Training draws those starts jittered (β ± half a sector, ρ, w, h × U(0.8, 1.2)), uniform
+random boxes, or a mix (``train_start``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import kornia
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from ..camera import UnifiedCamera
+from ..geometry import box_corners, box_image_bounds, box_mask, box_overlap
+from .base import BoxSearchEnv, evenly_spaced_angles, parse_bounds
+
+__all__ = ["OmniDetectionEnv", "OMNI_ACTION_NAMES"]
+
+OMNI_ACTION_NAMES = ("rho+", "rho-", "beta+", "beta-", "w+", "w-", "h+", "h-", "trigger")
+
+
+class OmniDetectionEnv(BoxSearchEnv):
+    """Batched TorchRL environment over world boxes (ρ, β, z, w, h); see the module docstring.
+
+    Args:
+        camera: the dataset's calibration (one camera for all images).
+        images, gt_boxes, gt_valid: see :class:`~omnidrl.envs.base.BoxSearchEnv`
+            (``gt_boxes`` are world boxes (M, P, 5)).
+        crop_mode: ``"enclosing"`` or ``"rectified"``.
+        rho_bounds, w_bounds, h_bounds: valid ranges (metres) of ρ, w and h.
+        random_rho, random_w, random_h: ranges of random training starts.
+        start_rho, start_size, num_starts, start_offset: the test starts.
+        max_angular_width: the widest box allowed, radians around the axis.
+        **kwargs: the options of :class:`~omnidrl.envs.base.BoxSearchEnv`.
+
+    >>> from omnidrl.camera import UnifiedCamera, look_down_pose
+    >>> cam = UnifiedCamera.from_opencv([[120, 0, 80], [0, 120, 80], [0, 0, 1]], [0, 0, 0, 0], 0.9, (160, 160),
+    ...                                 look_down_pose(1.3))
+    >>> images = torch.zeros(2, 3, 160, 160, dtype=torch.uint8)
+    >>> gt = torch.tensor([[[2.0, 0.5, 0.0, 0.5, 1.7]], [[3.0, -1.0, 0.0, 0.6, 1.8]]])
+    >>> env = OmniDetectionEnv(cam, images, gt, torch.ones(2, 1, dtype=torch.bool), num_envs=4, crop_size=32)
+    >>> env.reset()["pixels"].shape
+    torch.Size([4, 3, 32, 32])
+    """
+
+    box_dim = 5
+    action_names = OMNI_ACTION_NAMES
+
+    def __init__(
+        self,
+        camera: UnifiedCamera,
+        images: Tensor,
+        gt_boxes: Tensor,
+        gt_valid: Tensor,
+        *,
+        crop_mode: str = "enclosing",
+        rho_bounds: Sequence[float] = (0.3, 8.0),
+        w_bounds: Sequence[float] = (0.15, 3.0),
+        h_bounds: Sequence[float] = (0.3, 3.0),
+        random_rho: Sequence[float] = (0.8, 5.0),
+        random_w: Sequence[float] = (0.4, 1.6),
+        random_h: Sequence[float] = (1.2, 2.4),
+        start_rho: float = 1.0,
+        start_size: Sequence[float] = (1.6, 2.2),
+        num_starts: int = 6,
+        start_offset: float = 0.0,
+        max_angular_width: float = math.radians(150),
+        **kwargs,
+    ) -> None:
+        if not isinstance(camera, UnifiedCamera):
+            raise TypeError(f"camera must be an UnifiedCamera, got {type(camera).__name__}")
+        if crop_mode not in ("enclosing", "rectified"):
+            raise ValueError(f"crop_mode must be 'enclosing' or 'rectified', got {crop_mode!r}")
+        if tuple(images.shape[-2:]) != (camera.height, camera.width):
+            raise ValueError(
+                f"images are {images.shape[-1]}x{images.shape[-2]} but the camera's image_size is "
+                f"{camera.width}x{camera.height}"
+            )
+        self.rho_bounds = parse_bounds("rho_bounds", rho_bounds)
+        self.w_bounds = parse_bounds("w_bounds", w_bounds)
+        self.h_bounds = parse_bounds("h_bounds", h_bounds)
+        self.random_rho = parse_bounds("random_rho", random_rho)
+        self.random_w = parse_bounds("random_w", random_w)
+        self.random_h = parse_bounds("random_h", random_h)
+        if num_starts < 1:
+            raise ValueError(f"num_starts must be >= 1, got {num_starts}")
+        if len(start_size) != 2 or min(start_size) <= 0 or start_rho <= 0:
+            raise ValueError(f"start_rho must be > 0 and start_size a positive (w, h), got {start_rho}, {start_size}")
+        self.crop_mode = crop_mode
+        self.max_angular_width = max_angular_width
+        device = kwargs.get("device", "cpu")
+        self.camera = camera.to(device=device, dtype=torch.float32)
+        self._starts = torch.stack(
+            [
+                torch.full((num_starts,), float(start_rho)),
+                evenly_spaced_angles(num_starts, start_offset),
+                torch.zeros(num_starts),
+                torch.full((num_starts,), float(start_size[0])),
+                torch.full((num_starts,), float(start_size[1])),
+            ],
+            dim=-1,
+        )
+        gt_boxes = gt_boxes.to(torch.float32).clone()
+        gt_boxes[~gt_valid] = torch.tensor([1.0, 0.0, 0.0, 0.5, 1.0])  # padding, masked out of IoUs
+        super().__init__(images, gt_boxes, gt_valid, **kwargs)
+
+    @classmethod
+    def from_dataset(cls, dataset, **kwargs) -> "OmniDetectionEnv":
+        """An environment over an :class:`~omnidrl.data.OmniDataset` (all its images, loaded to memory)."""
+        boxes, valid = dataset.boxes()
+        return cls(dataset.camera, dataset.load_images(), boxes, valid, **kwargs)
+
+    # ------------------------------------------------------------------ hooks
+    def test_starts(self) -> Tensor:
+        return self._starts
+
+    def random_boxes(self, n: int) -> Tensor:
+        u = torch.rand(n, 4, generator=self.rng)
+        lerp = lambda b, t: b[0] + (b[1] - b[0]) * t  # noqa: E731
+        return torch.stack(
+            [
+                lerp(self.random_rho, u[:, 0]),
+                (u[:, 1] * 2 - 1) * math.pi,
+                torch.zeros(n),
+                lerp(self.random_w, u[:, 2]),
+                lerp(self.random_h, u[:, 3]),
+            ],
+            dim=-1,
+        )
+
+    def jitter(self, box: Tensor) -> Tensor:
+        n = box.shape[0]
+        u = torch.rand(n, 4, generator=self.rng).to(box.device)
+        out = box.clone()
+        sector = 2 * math.pi / self.num_starts
+        out[:, 1] = box[:, 1] + (u[:, 0] - 0.5) * sector
+        out[:, 1] = torch.atan2(torch.sin(out[:, 1]), torch.cos(out[:, 1]))
+        scale = 0.8 + 0.4 * u[:, 1:]
+        out[:, 0] *= scale[:, 0]
+        out[:, 3] *= scale[:, 1]
+        out[:, 4] *= scale[:, 2]
+        return self._clamp(out)
+
+    def _clamp(self, box: Tensor) -> Tensor:
+        rho = box[..., 0].clamp(*self.rho_bounds)
+        beta = torch.atan2(torch.sin(box[..., 1]), torch.cos(box[..., 1]))
+        w = box[..., 3].clamp(*self.w_bounds)
+        h = box[..., 4].clamp(*self.h_bounds)
+        return torch.stack((rho, beta, torch.zeros_like(rho), w, h), dim=-1)
+
+    def valid_boxes(self, box: Tensor) -> Tensor:
+        """Bool (...): boxes whose corners are all imaged and whose angular width is allowed."""
+        corners_ok = self.camera.visible_world(box_corners(box)).all(-1)
+        angular = 2 * torch.atan(box[..., 3] / (2 * box[..., 0]))
+        return corners_ok & (angular <= self.max_angular_width)
+
+    def apply_action(self, box: Tensor, action: Tensor) -> Tensor:
+        a = self.step_fraction
+        rho, beta, z, w, h = box.unbind(-1)
+        dbeta = 2 * torch.atan(w / (2 * rho))
+        sign = torch.where(action % 2 == 0, 1.0, -1.0).to(box)
+        kind = torch.div(action, 2, rounding_mode="floor")  # 0 rho, 1 beta, 2 w, 3 h, 4 trigger
+        new = torch.stack(
+            (
+                torch.where(kind == 0, rho + sign * a * w, rho),
+                torch.where(kind == 1, beta + sign * a * dbeta, beta),
+                z,
+                torch.where(kind == 2, w * (1 + sign * a), w),
+                torch.where(kind == 3, h * (1 + sign * a), h),
+            ),
+            dim=-1,
+        )
+        new = self._clamp(new)
+        ok = self.valid_boxes(new) & (kind < 4)
+        return torch.where(ok[..., None], new, box)
+
+    def pairwise_overlap(self, box: Tensor, slots: Tensor) -> tuple[Tensor, Tensor]:
+        gt = self.data_boxes[self.image_index[slots]]  # (n, P, 5)
+        extra = box.ndim - 2
+        gt = gt.reshape(gt.shape[0], *([1] * extra), *gt.shape[1:])
+        inter, area_box, area_gt = box_overlap(self.camera, box.unsqueeze(-2), gt)
+        iou = inter / (area_box + area_gt - inter).clamp_min(1e-12)
+        return iou, inter / area_gt.clamp_min(1e-12)
+
+    def crop(self, box: Tensor) -> tuple[Tensor, Tensor]:
+        s = self.crop_size
+        bounds = box_image_bounds(self.camera, box)
+        if self.crop_mode == "enclosing":
+            u0, v0 = bounds[:, 0], bounds[:, 1]
+            u1 = torch.maximum(bounds[:, 2], u0 + 1)
+            v1 = torch.maximum(bounds[:, 3], v0 + 1)
+            quad = torch.stack(
+                (torch.stack((u0, v0), -1), torch.stack((u1, v0), -1), torch.stack((u1, v1), -1), torch.stack((u0, v1), -1)),
+                dim=1,
+            )
+            crops = kornia.geometry.transform.crop_and_resize(self.images_float, quad, (s, s), align_corners=True)
+            return crops, bounds
+        # rectified: rows from the top edge down, columns from the β+ side (viewer's left) to β−
+        corners = box_corners(box)  # (N, 4, 3): x1, x2, x3, x4
+        t = torch.linspace(0, 1, s, device=box.device)
+        top_left, top_right = corners[:, 3], corners[:, 2]
+        bottom_left, bottom_right = corners[:, 1], corners[:, 0]
+        left = top_left[:, None] + t[None, :, None] * (bottom_left - top_left)[:, None]  # (N, s, 3)
+        right = top_right[:, None] + t[None, :, None] * (bottom_right - top_right)[:, None]
+        points = left[:, :, None] + t[None, None, :, None] * (right - left)[:, :, None]  # (N, s, s, 3)
+        pix = self.camera.project_world(points)
+        grid = torch.stack(
+            (2 * pix[..., 0] / (self.camera.width - 1) - 1, 2 * pix[..., 1] / (self.camera.height - 1) - 1), dim=-1
+        )
+        crops = F.grid_sample(self.images_float, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+        return crops, bounds
+
+    def normalise_box(self, box: Tensor) -> Tensor:
+        norm = lambda x, b: 2 * (x - b[0]) / (b[1] - b[0]) - 1  # noqa: E731
+        return torch.stack(
+            (
+                norm(box[..., 0], self.rho_bounds),
+                torch.cos(box[..., 1]),
+                torch.sin(box[..., 1]),
+                norm(box[..., 3], self.w_bounds),
+                norm(box[..., 4], self.h_bounds),
+            ),
+            dim=-1,
+        )
+
+    def inhibit(self, slots: Tensor, box: Tensor) -> None:
+        mask = box_mask(self.camera, box)  # (n, H, W)
+        for slot, m in zip(slots.tolist(), mask):
+            self.images[slot][:, m] = 0
+            self.images_float[slot][:, m] = 0.0

@@ -1,0 +1,258 @@
+"""The paper's test protocol and its metrics.
+
+Protocol (for every test image):
+
+1. The K start boxes (six in the paper) are scored: by the classification branch's
+   P(pedestrian) for the multi-task agent, by the true IoU for the oracle; agents with no
+   scorer give every start the same score.
+2. The starts whose score is at least ``select_threshold`` are run, best first (if none
+   reaches it, the single best start is run; with no scorer all starts run, in order).
+3. Each run takes at most ``max_steps`` actions. The image's search stops at the first
+   trigger: that box is the detection. Steps are counted from the first start's first
+   action until that trigger (runs that ended without a trigger count all their steps).
+
+Runs are executed batched and in parallel; the sequential reading above is applied
+afterwards, which gives the same result as running them one after the other.
+
+Metrics (:func:`detection_metrics`): ``avg_steps`` (mean steps per image), ``avg_iou``
+(mean IoU of the detections), ``correct_pct`` (percentage of images whose detection has
+IoU ≥ τ), ``rmse_rho``/``std_rho`` (metres) and ``rmse_beta``/``std_beta`` (radians) of the
+detection's position error against the person it overlaps most (world boxes only),
+``detections`` and ``images``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import Tensor
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+from tqdm.auto import tqdm
+
+from .envs.base import TRIGGER, BoxSearchEnv
+
+__all__ = ["RunRecords", "run_pairs", "score_starts", "select_pairs", "detection_metrics", "evaluate", "format_paper_table"]
+
+
+@dataclass
+class RunRecords:
+    """One row per run (an image and a start). All tensors (R,) unless noted.
+
+    image_index, start_index: which run; score: its start's score; triggered: whether
+    it ended with a trigger; steps: actions taken; iou: IoU with the target when it
+    ended; box, target_box (R, D): the final box and its target; confidence: the
+    trigger's action value at the end (NaN when the policy gives none).
+    """
+
+    image_index: Tensor
+    start_index: Tensor
+    score: Tensor
+    triggered: Tensor
+    steps: Tensor
+    iou: Tensor
+    box: Tensor
+    target_box: Tensor
+    confidence: Tensor
+
+
+def score_starts(env: BoxSearchEnv, scorer: Callable[[TensorDictBase], Tensor] | None, num_images: int | None = None) -> Tensor:
+    """Scores (M, K) of every image's K start boxes; ``scorer`` maps a reset TensorDict to (N,) scores."""
+    m = env.data_images.shape[0] if num_images is None else num_images
+    k = env.num_starts
+    if scorer is None:
+        return torch.zeros(m, k)
+    img, start = torch.meshgrid(torch.arange(m), torch.arange(k), indexing="ij")
+    pairs = torch.stack((img.reshape(-1), start.reshape(-1)), -1)
+    env.set_eval_pairs(pairs)
+    scores = torch.empty(pairs.shape[0])
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for first in range(0, pairs.shape[0], env.num_envs):
+            td = env.reset()
+            s = scorer(td).reshape(-1).float().cpu()
+            take = min(env.num_envs, pairs.shape[0] - first)
+            scores[first : first + take] = s[:take]
+    return scores.reshape(m, k)
+
+
+def select_pairs(scores: Tensor, select_threshold: float | None) -> tuple[Tensor, Tensor]:
+    """The (image, start) pairs (R, 2) to run, and their rank (R,) within the image (0 = first).
+
+    With ``select_threshold`` None every start runs, in start order.
+    """
+    m, k = scores.shape
+    order = torch.argsort(-scores, dim=1, stable=True)  # (M, K) best first
+    ranked = torch.gather(scores, 1, order)
+    if select_threshold is None:
+        keep = torch.ones_like(ranked, dtype=torch.bool)
+    else:
+        keep = ranked >= select_threshold
+        keep[:, 0] = True
+    img = torch.arange(m)[:, None].expand(m, k)
+    rank = torch.arange(k)[None, :].expand(m, k)
+    return torch.stack((img[keep], order[keep]), -1), rank[keep]
+
+
+def run_pairs(
+    env: BoxSearchEnv,
+    policy: TensorDictModuleBase,
+    pairs: Tensor,
+    progress: bool = False,
+    on_step: Callable[[BoxSearchEnv, TensorDictBase], None] | None = None,
+) -> dict[str, Tensor]:
+    """Run ``policy`` from each (image, start) pair (R, 2) until trigger or truncation.
+
+    ``on_step(env, td)`` is called after every step, before finished slots are reset
+    (e.g. :meth:`omnidrl.logging.RerunLogger.log_env_step`).
+
+    Returns per-run tensors (R, …): ``triggered``, ``steps``, ``iou``, ``box``, ``target_box``,
+    ``confidence``. Slots that finish are reset to the next pair, so all env slots stay busy.
+    """
+    r = pairs.shape[0]
+    env.set_eval_pairs(pairs)
+    d = env.box_dim
+    out = {
+        "triggered": torch.zeros(r, dtype=torch.bool),
+        "steps": torch.zeros(r, dtype=torch.long),
+        "iou": torch.zeros(r),
+        "box": torch.zeros(r, d),
+        "target_box": torch.zeros(r, d),
+        "confidence": torch.full((r,), math.nan),
+    }
+    n = env.num_envs
+    slot_run = torch.arange(n)  # which run each slot holds (>= r: a spare slot)
+    next_run = n
+    done_runs = 0
+    bar = tqdm(total=r, desc="evaluating", unit="run", disable=not progress, leave=False)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.reset()
+        while done_runs < r:
+            td = policy(td)
+            action = td.get("action").argmax(-1).cpu()
+            value = td.get("action_value", None)
+            td = env.step(td)
+            if on_step is not None:
+                on_step(env, td)
+            nxt = td.get("next")
+            done = nxt.get("done").reshape(n).cpu()
+            active = slot_run < r
+            finished = done & active
+            if finished.any():
+                runs = slot_run[finished]
+                out["triggered"][runs] = (action[finished] == TRIGGER)
+                out["steps"][runs] = nxt.get("step_count").reshape(n).cpu()[finished]
+                out["iou"][runs] = nxt.get("iou").reshape(n).cpu()[finished]
+                out["box"][runs] = nxt.get("box").cpu()[finished]
+                out["target_box"][runs] = nxt.get("target_box").cpu()[finished]
+                if value is not None:
+                    out["confidence"][runs] = value[..., TRIGGER].reshape(n).float().cpu()[finished]
+                done_runs += int(finished.sum())
+                bar.update(int(finished.sum()))
+            td = step_mdp(td)
+            if done.any():
+                # reset finished slots; they pick up the next pairs in order
+                slot_run[done] = torch.arange(next_run, next_run + int(done.sum()))
+                next_run += int(done.sum())
+                td.set("_reset", done.reshape(n, 1).to(env.device))
+                td = env.reset(td)
+    bar.close()
+    return out
+
+
+def detection_metrics(records: RunRecords, rank: Tensor, num_images: int, iou_threshold: float = 0.6, world_boxes: bool = True) -> dict[str, float]:
+    """Apply the sequential reading of the protocol to runs and compute the paper's metrics.
+
+    Args:
+        records: the runs; rank: each run's order within its image (0 first).
+        num_images: the number of test images (images with no run count as misses).
+        iou_threshold: τ.
+        world_boxes: whether boxes are (ρ, β, z, w, h), so position errors apply.
+    """
+    steps_total = torch.zeros(num_images)
+    det_run = torch.full((num_images,), -1, dtype=torch.long)
+    order = torch.argsort(records.image_index * 1000 + rank)
+    for i in order.tolist():
+        img = int(records.image_index[i])
+        if det_run[img] >= 0:
+            continue  # the search of this image already stopped at a trigger
+        steps_total[img] += float(records.steps[i])
+        if bool(records.triggered[i]):
+            det_run[img] = i
+    detected = det_run >= 0
+    runs = det_run[detected]
+    ious = records.iou[runs]
+    correct = ious >= iou_threshold
+    metrics = {
+        "images": float(num_images),
+        "detections": float(detected.sum()),
+        "avg_steps": float(steps_total.mean()),
+        "avg_iou": float(ious.mean()) if runs.numel() else 0.0,
+        "correct_pct": 100.0 * float(correct.sum()) / max(num_images, 1),
+    }
+    if world_boxes:
+        if runs.numel():
+            err_rho = records.box[runs, 0] - records.target_box[runs, 0]
+            d = records.box[runs, 1] - records.target_box[runs, 1]
+            err_beta = torch.atan2(torch.sin(d), torch.cos(d))
+            metrics.update(
+                rmse_rho=float(err_rho.pow(2).mean().sqrt()),
+                rmse_beta=float(err_beta.pow(2).mean().sqrt()),
+                std_rho=float(err_rho.std(unbiased=False)),
+                std_beta=float(err_beta.std(unbiased=False)),
+            )
+        else:
+            metrics.update(rmse_rho=math.nan, rmse_beta=math.nan, std_rho=math.nan, std_beta=math.nan)
+    return metrics
+
+
+def evaluate(
+    env: BoxSearchEnv,
+    policy: TensorDictModuleBase,
+    scorer: Callable[[TensorDictBase], Tensor] | None = None,
+    select_threshold: float | None = 0.5,
+    progress: bool = True,
+    on_step: Callable[[BoxSearchEnv, TensorDictBase], None] | None = None,
+) -> tuple[dict[str, float], RunRecords]:
+    """Run the test protocol (module docstring) on every image of an eval-mode ``env``.
+
+    ``scorer`` maps a TensorDict of start observations to (N,) scores (None: all starts
+    run). Returns the metrics (plus ``detections_per_s`` and ``net_evals_per_image``, the
+    policy and scorer forward passes per image) and the per-run records.
+    """
+    if env.mode != "eval":
+        raise ValueError("evaluate needs an environment built with mode='eval'")
+    m = env.data_images.shape[0]
+    start = time.perf_counter()
+    scores = score_starts(env, scorer, m)
+    pairs, rank = select_pairs(scores, select_threshold if scorer is not None else None)
+    res = run_pairs(env, policy, pairs, progress=progress, on_step=on_step)
+    elapsed = time.perf_counter() - start
+    records = RunRecords(
+        image_index=pairs[:, 0],
+        start_index=pairs[:, 1],
+        score=scores[pairs[:, 0], pairs[:, 1]],
+        **res,
+    )
+    metrics = detection_metrics(records, rank, m, env.iou_threshold, world_boxes=env.box_dim == 5)
+    metrics["detections_per_s"] = m / elapsed
+    metrics["net_evals_per_image"] = (float(res["steps"].sum()) + (m * env.num_starts if scorer is not None else 0)) / m
+    metrics["eval_seconds"] = elapsed
+    env.set_eval_pairs(None)
+    return metrics, records
+
+
+_PAPER_COLUMNS = (("avg_steps", "avg steps", "{:.2f}"), ("avg_iou", "avg IoU", "{:.3f}"), ("correct_pct", "correct %", "{:.1f}"), ("train_steps", "training steps", "{:.3g}"))
+
+
+def format_paper_table(rows: dict[str, dict[str, float]]) -> str:
+    """A Markdown table in the layout of the paper's Table II (method → metrics)."""
+    lines = ["| method | " + " | ".join(c[1] for c in _PAPER_COLUMNS) + " |", "|---" * (len(_PAPER_COLUMNS) + 1) + "|"]
+    for name, m in rows.items():
+        cells = [fmt.format(m[key]) if key in m and m[key] == m[key] else "–" for key, _, fmt in _PAPER_COLUMNS]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)

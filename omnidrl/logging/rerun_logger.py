@@ -1,0 +1,803 @@
+"""Rerun recordings of the agent's search: the distorted image, its crop, the 3D room, the curves.
+
+Frames and pixels are those of :mod:`omnidrl.camera`. Two conversions happen here, at the
+border with Rerun, and nowhere else:
+
+* Pixels. Rerun's image space puts the top-left *corner* of the image at ``(0, 0)`` and the
+  centre of pixel (row 0, column 0) at ``(0.5, 0.5)``; the project puts that centre at
+  ``(0, 0)``. Every 2D coordinate logged is therefore shifted by :data:`PIXEL_OFFSET`.
+* Boxes. A box ``(ρ, β, z, w, h)`` (see :mod:`omnidrl.geometry`, ``z`` is its bottom edge)
+  becomes a Rerun ``Boxes3D`` in metres: centre at its middle
+  ``(ρ cos β, ρ sin β, z + h/2)``, half sizes ``(thickness/2, w/2, h/2)`` along its local axes
+  (normal, tangent, world Z), rotated by β about world Z (:func:`boxes3d_arrays`).
+
+Entity layout (``env_i`` is the environment slot ``i`` of the batch)::
+
+    world                         view coordinates (right handed, Z up), static
+    world/floor                   floor grid, static
+    world/camera/viewpoint        the single effective viewpoint (camera.center)
+    world/camera/mirror_axis      the mirror axis, from the viewpoint to the floor
+    world/env_i/ground_truth      all people of the image (Boxes3D), once per episode
+    world/env_i/target            the person the agent is matched to (Boxes3D), per step
+    world/env_i/agent             the agent's box (Boxes3D), per step
+    world/env_i/path              the agent's box centres over the episode (LineStrips3D)
+    image/env_i/image             the omnidirectional image (JPEG), once per episode
+    image/env_i/ground_truth      outlines of all people (LineStrips2D), once per episode
+    image/env_i/target            outline of the target (LineStrips2D), per step
+    image/env_i/agent             outline of the agent's box (LineStrips2D), per step
+    image/env_i/crop_bounds       the crop rectangle (Boxes2D), per step
+    crop/env_i                    the crop the network sees (JPEG), per step
+    agent/env_i/action            the action taken (TextLog), per step
+    agent/env_i/episode           which image each episode searches (TextLog)
+    agent/env_i/q_values          the Q-values, one series per action (Scalars), per step
+    agent/env_i/reward, /iou      reward and IoU (Scalars), per step
+    train/...                     per update: losses, mean Q, temperature, lr, replay fill
+    eval/...                      per evaluation: every metric
+    video/<name>, hparams, histograms/<name>   TorchRL's logger interface
+
+Timelines: ``step`` (the global step given by the caller), ``episode`` (per environment slot)
+and ``wall_time`` (seconds since the logger was created), besides Rerun's own ``log_time``.
+"""
+
+from __future__ import annotations
+
+import atexit
+import functools
+import math
+import os
+import time
+import uuid
+import warnings
+import weakref
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+import torch
+from tensordict import TensorDictBase
+from torch import Tensor
+from torchrl.record.loggers import Logger
+
+from ..camera import UnifiedCamera
+from ..geometry import box_outline, check_boxes
+
+__all__ = [
+    "DEFAULT_ACTION_NAMES",
+    "PIXEL_OFFSET",
+    "RerunLogger",
+    "boxes3d",
+    "boxes3d_arrays",
+    "default_blueprint",
+    "outline_strips",
+]
+
+#: The environment's action order (a local copy of ``omnidrl.envs.ACTION_NAMES``).
+DEFAULT_ACTION_NAMES = ("rho+", "rho-", "beta+", "beta-", "w+", "w-", "h+", "h-", "trigger")
+
+#: Added to project pixels to get Rerun image coordinates (pixel centres at half integers there).
+PIXEL_OFFSET = 0.5
+
+GROUND_TRUTH_COLOR = (40, 200, 80)
+TARGET_COLOR = (255, 200, 0)
+AGENT_COLOR = (235, 50, 50)
+CROP_COLOR = (40, 170, 255)
+PATH_COLOR = (255, 120, 60)
+CAMERA_COLOR = (200, 200, 255)
+FLOOR_COLOR = (120, 120, 120)
+
+_URL_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
+
+
+# ---------------------------------------------------------------------------- visual helpers
+def boxes3d_arrays(box: Tensor, thickness: float = 0.02) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rerun ``Boxes3D`` parameters of boxes ``(..., 5)`` (world frame, metres).
+
+    Returns ``centres`` (..., 3) at the middle of each rectangle, ``half_sizes`` (..., 3)
+    ``(thickness/2, w/2, h/2)`` along the box's (normal, tangent, Z) axes and ``angles`` (...),
+    the rotation about world Z (β) that takes the box's local x axis to its normal. float64.
+
+    >>> c, hs, a = boxes3d_arrays(torch.tensor([2.0, 0.0, 0.0, 0.5, 2.0]))
+    >>> c.tolist(), hs.tolist(), float(a)
+    ([2.0, 0.0, 1.0], [0.01, 0.25, 1.0], 0.0)
+    """
+    check_boxes(box)
+    if not math.isfinite(thickness) or thickness <= 0:
+        raise ValueError(f"thickness must be a positive number of metres, got {thickness}")
+    rho, beta, z, w, h = np.moveaxis(box.detach().to("cpu", torch.float64).numpy(), -1, 0)
+    centres = np.stack((rho * np.cos(beta), rho * np.sin(beta), z + h / 2), axis=-1)
+    half_sizes = np.stack((np.full_like(rho, thickness / 2), w / 2, h / 2), axis=-1)
+    return centres, half_sizes, beta
+
+
+def boxes3d(
+    box: Tensor,
+    thickness: float = 0.02,
+    *,
+    color: Sequence[int] | None = None,
+    labels: Sequence[str] | None = None,
+) -> rr.Boxes3D:
+    """A Rerun ``Boxes3D`` of boxes ``(..., 5)``, flattened to one batch (see :func:`boxes3d_arrays`)."""
+    centres, half_sizes, angles = boxes3d_arrays(box.reshape(-1, 5), thickness)
+    return rr.Boxes3D(
+        centers=centres,
+        half_sizes=half_sizes,
+        rotation_axis_angles=[rr.RotationAxisAngle(axis=(0.0, 0.0, 1.0), radians=float(a)) for a in angles],
+        colors=color,
+        labels=labels,
+    )
+
+
+def outline_strips(camera: UnifiedCamera, box: Tensor, samples_per_edge: int = 16) -> list[np.ndarray]:
+    """Closed image outlines of boxes ``(B, 5)`` in Rerun image coordinates.
+
+    Each is :func:`omnidrl.geometry.box_outline` with its first point repeated at the end and
+    :data:`PIXEL_OFFSET` added: an array ``(4 * (samples_per_edge - 1) + 1, 2)`` (fewer where
+    points project to non-finite pixels, which are dropped). Boxes are assumed to be imaged
+    (the outline of a box behind the mirror's limit is meaningless, as in ``box_outline``).
+    """
+    if box.ndim != 2:
+        raise ValueError(f"box must have shape (B, 5), got {tuple(box.shape)}")
+    pixels = box_outline(camera, box.detach().to(camera.device, camera.dtype), samples_per_edge)
+    pixels = pixels.cpu().numpy() + PIXEL_OFFSET
+    strips = []
+    for loop in pixels:
+        loop = np.concatenate((loop, loop[:1]), axis=0)
+        strips.append(loop[np.isfinite(loop).all(-1)])
+    return strips
+
+
+def default_blueprint(env_index: int = 0) -> rrb.Blueprint:
+    """The default layout: image with outlines and crop, the 3D room, plots, for slot ``env_index``."""
+    env = f"env_{int(env_index)}"
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.Spatial2DView(origin=f"image/{env}", name="omnidirectional image"),
+                rrb.Spatial2DView(origin=f"crop/{env}", name="crop (network input)"),
+                row_shares=[3, 2],
+            ),
+            rrb.Spatial3DView(origin="world", name="room"),
+            rrb.Vertical(
+                rrb.TimeSeriesView(
+                    origin="/", contents=[f"/agent/{env}/iou", f"/agent/{env}/reward"], name="IoU and reward"
+                ),
+                rrb.TimeSeriesView(origin=f"agent/{env}/q_values", name="Q-values"),
+                rrb.Tabs(
+                    rrb.TimeSeriesView(origin="train", name="training"),
+                    rrb.TimeSeriesView(origin="eval", name="evaluation"),
+                ),
+                rrb.TextLogView(origin=f"agent/{env}", name="actions"),
+            ),
+            column_shares=[2, 2, 1.5],
+        ),
+        rrb.TimePanel(timeline="step"),
+        collapse_panels=True,
+    )
+
+
+# ---------------------------------------------------------------------------- small converters
+def _entity_path(name: str, what: str = "name") -> str:
+    if not isinstance(name, str):
+        raise TypeError(f"{what} must be a string, got {type(name).__name__}")
+    parts = [p for p in name.split("/") if p]
+    if not parts:
+        raise ValueError(f"{what} must name an entity, got {name!r}")
+    return "/".join(rr.escape_entity_path_part(p) for p in parts)
+
+
+def _to_float(value: Any, name: str) -> float:
+    if isinstance(value, Tensor):
+        if value.numel() != 1:
+            raise ValueError(f"{name}: expected a single number, got a tensor of shape {tuple(value.shape)}")
+        return float(value.detach().cpu().item())
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name}: expected a number, got {type(value).__name__}") from None
+
+
+def _to_step(step: Any) -> int | None:
+    if step is None:
+        return None
+    if isinstance(step, Tensor):
+        step = step.detach().cpu().item()
+    if isinstance(step, bool) or int(step) != step or int(step) < 0:
+        raise ValueError(f"step must be a non-negative integer, got {step!r}")
+    return int(step)
+
+
+def _hwc_uint8(image: Tensor, name: str) -> np.ndarray:
+    """(C, H, W) uint8, C in {1, 3} → (H, W, C) numpy for Rerun."""
+    if image.ndim != 3 or image.shape[0] not in (1, 3):
+        raise ValueError(f"{name} must have shape (C, H, W) with C in (1, 3), got {tuple(image.shape)}")
+    if image.dtype != torch.uint8:
+        raise TypeError(f"{name} must be uint8, got {image.dtype}")
+    return np.ascontiguousarray(image.detach().cpu().permute(1, 2, 0).numpy())
+
+
+def _flatten(cfg: Mapping, prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in cfg.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            out.update(_flatten(value, f"{name}."))
+        else:
+            out[name] = value
+    return out
+
+
+def _close_at_exit(ref: weakref.ReferenceType) -> None:
+    logger = ref()
+    if logger is not None:
+        logger.close()
+
+
+@dataclass
+class _EnvTrack:
+    """What the logger remembers about one environment slot."""
+
+    episode: int = -1
+    path: list = field(default_factory=list)  # box centres (3,) of the current episode
+    visuals_pending: bool = True  # the image and ground truth of the episode are still to be logged
+    previous_done: bool = False
+
+
+# ---------------------------------------------------------------------------- the logger
+class RerunLogger(Logger):
+    """A TorchRL logger that writes a Rerun recording of training and of the agent's search.
+
+    The recording always goes to ``<log_dir>/<exp_name>/<file_name>`` (an ``.rrd`` file, no
+    viewer needed; a file of that name is replaced). It is written as a stream, not through
+    a temporary file, so that a viewer can follow it live and a crash keeps what was
+    flushed; ``spawn=True`` also opens a local viewer and ``connect=URL`` also streams
+    to a running one (``rerun+http://host:port/proxy``). Each logger owns its own
+    ``rr.RecordingStream``: several loggers in one process never mix their data, and the
+    global recording is left alone.
+
+    The file stays readable whatever happens: the stream is flushed every ``flush_every_s``
+    seconds, on :meth:`flush`, on :meth:`close` (also reached through ``with``, even when the
+    block raises) and at interpreter exit. A file cut short by a hard kill lacks its footer
+    but still reads with ``rerun.chunk.RrdReader(path).stream()``.
+
+    Args:
+        exp_name: experiment name, the run folder's name (no path separators).
+        log_dir: folder holding the run folders.
+        spawn: also start a Rerun viewer on ``port`` and stream to it.
+        connect: URL of a running viewer or proxy to stream to as well.
+        port: port of the spawned viewer.
+        env_indices: environment slots whose steps are logged (``None``: all).
+        max_envs: at most this many of them (the first ones).
+        log_every: log the step visuals and scalars of every ``log_every``-th transition
+            (episode bookkeeping and images still follow every transition).
+        jpeg_quality: JPEG quality (1-100) of the logged images and crops.
+        outline_samples: points per edge of the distorted outlines.
+        box_thickness: thickness in metres of the boxes in the 3D view.
+        floor_half_extent: half side in metres of the floor grid (1 m cells).
+        action_names: names of the actions, in the order of the one-hot ``"action"``.
+        flush_every_s: at a log call, flush the stream (blocking) when this many seconds
+            have passed since the last flush (``None``: only on flush/close/exit).
+        blueprint: the viewer layout; ``None`` gives :func:`default_blueprint` of the first
+            logged slot.
+        application_id: Rerun application id (groups recordings in the viewer).
+        file_name: name of the ``.rrd`` file in the run folder.
+
+    Example (``td`` a transition with batch ``[N]``, see :meth:`log_transition`)::
+
+        with RerunLogger("dqn", "logs") as logger:
+            logger.log_hparams({"lr": 1e-4})
+            logger.log_env_step(env, td, step=frames)
+            logger.log_update(frames, dqn_loss=loss, mean_q=q, lr=1e-4)
+    """
+
+    def __init__(
+        self,
+        exp_name: str,
+        log_dir: str | os.PathLike = "logs",
+        *,
+        spawn: bool = False,
+        connect: str | None = None,
+        port: int = 9876,
+        env_indices: Sequence[int] | None = (0,),
+        max_envs: int | None = None,
+        log_every: int = 1,
+        jpeg_quality: int = 75,
+        outline_samples: int = 16,
+        box_thickness: float = 0.02,
+        floor_half_extent: float = 5.0,
+        action_names: Sequence[str] = DEFAULT_ACTION_NAMES,
+        flush_every_s: float | None = 5.0,
+        blueprint: rrb.Blueprint | None = None,
+        application_id: str = "omnidrl",
+        file_name: str = "recording.rrd",
+    ) -> None:
+        if not isinstance(exp_name, str) or not exp_name or "/" in exp_name or os.sep in exp_name:
+            raise ValueError(f"exp_name must be a non-empty name without path separators, got {exp_name!r}")
+        if connect is not None and (not isinstance(connect, str) or not connect.startswith(_URL_SCHEMES)):
+            raise ValueError(f"connect must be a URL starting with one of {_URL_SCHEMES}, got {connect!r}")
+        if int(port) != port or not 0 < int(port) < 65536:
+            raise ValueError(f"port must be an integer in 1..65535, got {port!r}")
+        self.env_indices = None if env_indices is None else self._check_indices(env_indices, "env_indices")
+        if max_envs is not None and (int(max_envs) != max_envs or max_envs < 1):
+            raise ValueError(f"max_envs must be a positive integer or None, got {max_envs!r}")
+        if int(log_every) != log_every or log_every < 1:
+            raise ValueError(f"log_every must be a positive integer, got {log_every!r}")
+        if int(jpeg_quality) != jpeg_quality or not 1 <= jpeg_quality <= 100:
+            raise ValueError(f"jpeg_quality must be an integer in 1..100, got {jpeg_quality!r}")
+        if int(outline_samples) != outline_samples or outline_samples < 2:
+            raise ValueError(f"outline_samples must be an integer >= 2, got {outline_samples!r}")
+        for name, value in (("box_thickness", box_thickness), ("floor_half_extent", floor_half_extent)):
+            if not math.isfinite(value) or value <= 0:
+                raise ValueError(f"{name} must be a positive number of metres, got {value!r}")
+        if isinstance(action_names, str) or not all(isinstance(a, str) for a in action_names) or not action_names:
+            raise ValueError(f"action_names must be a non-empty sequence of strings, got {action_names!r}")
+        if flush_every_s is not None and (not math.isfinite(flush_every_s) or flush_every_s < 0):
+            raise ValueError(f"flush_every_s must be a non-negative number of seconds or None, got {flush_every_s!r}")
+        if not isinstance(file_name, str) or not file_name.endswith(".rrd") or "/" in file_name or os.sep in file_name:
+            raise ValueError(f"file_name must be a file name ending in .rrd, got {file_name!r}")
+
+        self.spawn = bool(spawn)
+        self.connect = connect
+        self.port = int(port)
+        self.max_envs = None if max_envs is None else int(max_envs)
+        self.log_every = int(log_every)
+        self.jpeg_quality = int(jpeg_quality)
+        self.outline_samples = int(outline_samples)
+        self.box_thickness = float(box_thickness)
+        self.floor_half_extent = float(floor_half_extent)
+        self.action_names = tuple(action_names)
+        self.flush_every_s = flush_every_s
+        self.application_id = application_id
+        self.file_name = file_name
+        first_env = self.env_indices[0] if self.env_indices else 0
+        self.blueprint = default_blueprint(first_env) if blueprint is None else blueprint
+
+        self._t0 = time.monotonic()
+        self._last_flush = self._t0
+        self._closed = False
+        self._transitions = 0
+        self._envs: dict[int, _EnvTrack] = {}
+        self._series: set[str] = set()
+        self._camera_source: UnifiedCamera | None = None
+        self._camera: UnifiedCamera | None = None
+        self._camera_logged = False
+        super().__init__(exp_name=exp_name, log_dir=str(log_dir))
+        self._atexit_hook = functools.partial(_close_at_exit, weakref.ref(self))
+        atexit.register(self._atexit_hook)
+
+    # ------------------------------------------------------------------ TorchRL's interface
+    def _create_experiment(self) -> rr.RecordingStream:
+        """Open the recording stream with its sinks, send the blueprint and the static world."""
+        run_dir = Path(self.log_dir) / self.exp_name
+        run_dir.mkdir(parents=True, exist_ok=True)
+        self.path = run_dir / self.file_name
+        rec = rr.RecordingStream(self.application_id, recording_id=uuid.uuid4(), make_default=False)
+        rec.send_recording_name(self.exp_name)
+        sinks: list = [rr.FileSink(self.path)]
+        urls = []
+        if self.spawn:
+            rr.spawn(port=self.port, connect=False, recording=rec)
+            urls.append(f"rerun+http://127.0.0.1:{self.port}/proxy")
+        if self.connect is not None and self.connect not in urls:
+            urls.append(self.connect)
+        sinks.extend(rr.GrpcSink(url) for url in urls)
+        rec.set_sinks(*sinks, default_blueprint=self.blueprint)
+        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        rec.log("world/floor", self._floor_grid(), static=True)
+        return rec
+
+    def log_scalar(self, name: str, value: float, step: int | None = None) -> None:
+        """Log a scalar ``value`` as ``rr.Scalars`` at entity ``name`` (``/`` separates levels).
+
+        Without ``step`` the scalar goes to the last step set on this recording.
+        """
+        self._check_open()
+        path = _entity_path(name)
+        number = _to_float(value, name)
+        self._set_time(_to_step(step))
+        self._name_series(path, [name.rstrip("/").rsplit("/", 1)[-1]])
+        self.experiment.log(path, rr.Scalars(number))
+        self._maybe_flush()
+
+    def log_video(self, name: str, video: Tensor, step: int | None = None, **kwargs) -> None:
+        """Log a video as JPEG frames at ``video/<name>`` on the ``video_frame`` timeline.
+
+        ``video`` is ``(T, C, H, W)`` or ``(N, T, C, H, W)`` (TorchRL's VideoRecorder), C in
+        {1, 3}, uint8 or floating point in [0, 1]; with N > 1 each video goes to
+        ``video/<name>/<n>``. Extra keyword arguments (``fps``...) are accepted and ignored.
+        """
+        self._check_open()
+        path = _entity_path(name)
+        if not isinstance(video, Tensor) or video.ndim not in (4, 5) or video.shape[-3] not in (1, 3):
+            shape = tuple(video.shape) if isinstance(video, Tensor) else type(video).__name__
+            raise ValueError(f"video {name!r} must be a tensor (T, C, H, W) or (N, T, C, H, W) with C in (1, 3), got {shape}")
+        if video.is_floating_point():
+            video = (video.detach().clamp(0, 1) * 255).round().to(torch.uint8)
+        elif video.dtype != torch.uint8:
+            raise TypeError(f"video {name!r} must be uint8 or floating point, got {video.dtype}")
+        videos = video if video.ndim == 5 else video[None]
+        rec = self.experiment
+        self._set_time(_to_step(step))
+        for n, frames in enumerate(videos):
+            entity = f"video/{path}" if len(videos) == 1 else f"video/{path}/{n}"
+            for t, frame in enumerate(frames):
+                rec.set_time("video_frame", sequence=t)
+                rec.log(entity, rr.Image(_hwc_uint8(frame, f"video {name!r} frame {t}")).compress(self.jpeg_quality))
+        rec.disable_timeline("video_frame")
+        self._maybe_flush()
+
+    def log_hparams(self, cfg: Mapping) -> None:
+        """Log the configuration (nested mappings flattened to ``a.b`` keys) as a static table at ``hparams``."""
+        self._check_open()
+        if not isinstance(cfg, Mapping):
+            raise TypeError(f"cfg must be a mapping of hyperparameters, got {type(cfg).__name__}")
+        rows = "\n".join(f"| `{k}` | `{v}` |" for k, v in sorted(_flatten(cfg).items()))
+        text = f"| hyperparameter | value |\n|---|---|\n{rows}\n"
+        self.experiment.log("hparams", rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN), static=True)
+        self._maybe_flush()
+
+    def log_histogram(self, name: str, data: Sequence, step: int | None = None, bins: int = 64, **kwargs) -> None:
+        """Log a histogram of ``data`` (any shape, finite values) as a bar chart at ``histograms/<name>``."""
+        self._check_open()
+        path = _entity_path(name)
+        if isinstance(data, Tensor):
+            data = data.detach().cpu().to(torch.float64).numpy()
+        values = np.asarray(data, dtype=np.float64).reshape(-1)
+        if values.size == 0 or not np.isfinite(values).all():
+            raise ValueError(f"histogram {name!r}: data must be non-empty and finite")
+        if int(bins) != bins or bins < 1:
+            raise ValueError(f"bins must be a positive integer, got {bins!r}")
+        counts, edges = np.histogram(values, bins=int(bins))
+        self._set_time(_to_step(step))
+        self.experiment.log(f"histograms/{path}", rr.BarChart(counts, abscissa=(edges[:-1] + edges[1:]) / 2))
+        self._maybe_flush()
+
+    def __repr__(self) -> str:
+        sinks = [str(self.path)] + ([f"viewer:{self.port}"] if self.spawn else []) + ([self.connect] if self.connect else [])
+        return f"RerunLogger(exp_name={self.exp_name!r}, sinks={sinks}, closed={self._closed})"
+
+    # ------------------------------------------------------------------ life cycle
+    def flush(self, timeout: float | None = None) -> None:
+        """Write everything logged so far to the sinks (blocks at most ``timeout`` seconds)."""
+        if self._closed:
+            return
+        self.experiment.flush(timeout_sec=math.inf if timeout is None else float(timeout))
+        self._last_flush = time.monotonic()
+
+    def shutdown(self, timeout: float | None = None) -> None:
+        """Flush and close the recording (the file gets its footer). Safe to call twice."""
+        if self._closed:
+            return
+        try:
+            self.flush(timeout)
+        finally:
+            self._closed = True
+            self._service_shutdown = True
+            self.experiment.disconnect()
+            atexit.unregister(self._atexit_hook)
+
+    def __enter__(self) -> "RerunLogger":
+        self._check_open()
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        self.close()
+        return False
+
+    # ------------------------------------------------------------------ per update / evaluation
+    def log_update(
+        self,
+        step: int,
+        *,
+        dqn_loss: Any = None,
+        classification_loss: Any = None,
+        mean_q: Any = None,
+        temperature: Any = None,
+        lr: Any = None,
+        replay_fill: Any = None,
+        **extra: Any,
+    ) -> None:
+        """Log the scalars of one optimisation update as ``train/<name>`` (``None`` values are skipped).
+
+        ``replay_fill`` is the replay buffer's fill (a count or a fraction, as the caller
+        prefers); ``extra`` adds any other ``train/<key>`` scalar.
+        """
+        values = dict(
+            dqn_loss=dqn_loss,
+            classification_loss=classification_loss,
+            mean_q=mean_q,
+            temperature=temperature,
+            lr=lr,
+            replay_fill=replay_fill,
+            **extra,
+        )
+        for key, value in values.items():
+            if value is not None:
+                self.log_scalar(f"train/{key}", value, step)
+
+    def log_eval(self, metrics: Mapping[str, Any], step: int | None = None) -> None:
+        """Log every evaluation metric as ``eval/<name>`` (names already under ``eval/`` are kept)."""
+        if not isinstance(metrics, Mapping):
+            raise TypeError(f"metrics must be a mapping of names to numbers, got {type(metrics).__name__}")
+        for key, value in metrics.items():
+            self.log_scalar(key if str(key).startswith("eval/") else f"eval/{key}", value, step)
+
+    # ------------------------------------------------------------------ per environment step
+    def log_env_step(
+        self,
+        env: Any,
+        td: TensorDictBase,
+        *,
+        step: int | None = None,
+        env_indices: Sequence[int] | None = None,
+        new_episode_mask: Tensor | None = None,
+    ) -> None:
+        """:meth:`log_transition` with the camera, images and ground truth read off ``env``.
+
+        ``env`` needs the attributes ``camera``, ``images``, ``gt_boxes`` and ``gt_valid``
+        (see :meth:`log_transition`). Call it after ``env.step(td)`` and before the finished
+        environments are reset, so that ``env.images`` still shows ``td``'s scenes.
+        """
+        missing = [a for a in ("camera", "images", "gt_boxes", "gt_valid") if not hasattr(env, a)]
+        if missing:
+            raise TypeError(f"env ({type(env).__name__}) lacks the attribute(s) {missing} that log_env_step reads")
+        self.log_transition(
+            td,
+            env.camera,
+            env.images,
+            env.gt_boxes,
+            env.gt_valid,
+            step=step,
+            env_indices=env_indices,
+            new_episode_mask=new_episode_mask,
+        )
+
+    def log_transition(
+        self,
+        td: TensorDictBase,
+        camera: UnifiedCamera,
+        images: Tensor,
+        gt_boxes: Tensor,
+        gt_valid: Tensor,
+        *,
+        step: int | None = None,
+        env_indices: Sequence[int] | None = None,
+        new_episode_mask: Tensor | None = None,
+    ) -> None:
+        """Log one environment step for the chosen slots of a batch of ``N`` environments.
+
+        Args:
+            td: the transition, batch ``[N]``: ``"box"`` (N, 5) current box, ``"iou"`` (N, 1),
+                ``"pixels"`` (N, C, S, S) uint8 crop, ``"action"`` (N, A) one-hot and
+                ``("next", "reward")`` (N, 1) are required; ``"target_box"`` (N, 5),
+                ``"crop_bounds"`` (N, 4) (u0, v0, u1, v1) pixels, ``"action_value"`` (N, A),
+                ``"step_count"`` (N, 1), ``"image_index"`` (N,), ``("next", "done")`` (N, 1) and
+                ``("next", "box")`` (N, 5) are used when present.
+            camera: the camera of the images (world frame of :mod:`omnidrl.camera`).
+            images: (N, 3, H, W) uint8, the omnidirectional image of each slot, ``(W, H)`` equal
+                to ``camera.image_size``.
+            gt_boxes: (N, P, 5) every person of each slot's image, padded.
+            gt_valid: (N, P) bool, which rows of ``gt_boxes`` are people.
+            step: the global step (default: the number of transitions logged so far).
+            env_indices: slots to log (default: the logger's ``env_indices``/``max_envs``).
+            new_episode_mask: (N,) bool, which slots start an episode with this transition.
+                Default: ``step_count == 0`` when ``td`` has it, else the slot was done at its
+                previous transition (a slot's first transition always starts one).
+
+        The omnidirectional image and the ground truth are logged once per episode, at its
+        first logged transition; the rest every ``log_every``-th transition.
+        """
+        self._check_open()
+        n = self._check_transition(td, camera, images, gt_boxes, gt_valid)
+        selected = self._select(n, env_indices)
+        step = self._transitions if step is None else _to_step(step)
+        log_now = self._transitions % self.log_every == 0
+        self._transitions += 1
+        if not selected:
+            return
+        self._use_camera(camera)
+        starts = self._episode_starts(td, selected, new_episode_mask, n)
+        for env, start in zip(selected, starts):
+            one = td[env].cpu()  # this slot's transition, batch []; an integer index is a view
+            track = self._envs.setdefault(env, _EnvTrack())
+            if start or track.episode < 0:
+                track.episode += 1
+                track.path.clear()
+                track.visuals_pending = True
+            track.path.append(boxes3d_arrays(one["box"], self.box_thickness)[0])
+            if log_now:
+                self._set_time(step, track.episode)
+                self._log_camera()
+                if track.visuals_pending:
+                    self._log_episode_visuals(env, track, one, images[env], gt_boxes[env], gt_valid[env])
+                self._log_step_visuals(env, track, one)
+            done = one.get(("next", "done"), None)
+            track.previous_done = bool(done.any()) if done is not None else False
+            if track.previous_done and ("next", "box") in one.keys(include_nested=True):
+                track.path.append(boxes3d_arrays(one["next", "box"], self.box_thickness)[0])
+                if log_now:
+                    self._log_path(env, track)
+        self._maybe_flush()
+
+    # ------------------------------------------------------------------ internals
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError(f"{self!r} is closed")
+
+    @staticmethod
+    def _check_indices(indices: Sequence[int], name: str) -> tuple[int, ...]:
+        if isinstance(indices, (str, bytes)) or not isinstance(indices, Sequence) or not indices:
+            raise ValueError(f"{name} must be a non-empty sequence of environment indices, got {indices!r}")
+        out = []
+        for i in indices:
+            if isinstance(i, bool) or int(i) != i or i < 0:
+                raise ValueError(f"{name} must hold non-negative integers, got {indices!r}")
+            out.append(int(i))
+        if len(set(out)) != len(out):
+            raise ValueError(f"{name} must not repeat an index, got {indices!r}")
+        return tuple(out)
+
+    def _select(self, n: int, env_indices: Sequence[int] | None) -> tuple[int, ...]:
+        if env_indices is not None:
+            chosen = self._check_indices(env_indices, "env_indices")
+        elif self.env_indices is not None:
+            chosen = self.env_indices
+        else:
+            chosen = tuple(range(n))
+        bad = [i for i in chosen if i >= n]
+        if bad:
+            raise IndexError(f"env_indices {bad} out of range for a batch of {n} environments")
+        return chosen if self.max_envs is None else chosen[: self.max_envs]
+
+    def _check_transition(self, td, camera, images, gt_boxes, gt_valid) -> int:
+        if not isinstance(td, TensorDictBase):
+            raise TypeError(f"td must be a TensorDict, got {type(td).__name__}")
+        if td.batch_dims != 1:
+            raise ValueError(f"td must have a batch [N], got batch_size {tuple(td.batch_size)}")
+        n = td.batch_size[0]
+        keys = td.keys(include_nested=True)
+        for key in ("box", "iou", "pixels", "action", ("next", "reward")):
+            if key not in keys:
+                raise KeyError(f"td lacks the key {key!r} needed to log a transition")
+        expect = {"box": (5,), "target_box": (5,), "crop_bounds": (4,), "iou": (1,), ("next", "reward"): (1,)}
+        for key, tail in expect.items():
+            if key in keys and tuple(td.get(key).shape) != (n, *tail):
+                raise ValueError(f"td[{key!r}] must have shape {(n, *tail)}, got {tuple(td.get(key).shape)}")
+        pixels = td.get("pixels")
+        if pixels.ndim != 4 or pixels.shape[1] not in (1, 3) or pixels.dtype != torch.uint8:
+            got = f"{pixels.dtype} {tuple(pixels.shape)}"
+            raise ValueError(f"td['pixels'] must be uint8 (N, C, S, S) with C in (1, 3), got {got}")
+        actions = len(self.action_names)
+        for key in ("action", "action_value"):
+            if key in keys and tuple(td.get(key).shape) != (n, actions):
+                got = tuple(td.get(key).shape)
+                raise ValueError(f"td[{key!r}] must have shape {(n, actions)} (one column per action name), got {got}")
+        if not isinstance(camera, UnifiedCamera):
+            raise TypeError(f"camera must be an omnidrl.camera.UnifiedCamera, got {type(camera).__name__}")
+        if not isinstance(images, Tensor) or images.dtype != torch.uint8 or tuple(images.shape[:2]) != (n, 3) or images.ndim != 4:
+            got = f"{images.dtype} {tuple(images.shape)}" if isinstance(images, Tensor) else type(images).__name__
+            raise ValueError(f"images must be uint8 (N={n}, 3, H, W), got {got}")
+        if (images.shape[3], images.shape[2]) != tuple(camera.image_size):
+            raise ValueError(f"images are {images.shape[3]}x{images.shape[2]} but camera.image_size is {camera.image_size}")
+        if not isinstance(gt_boxes, Tensor) or gt_boxes.ndim != 3 or gt_boxes.shape[0] != n or gt_boxes.shape[2] != 5:
+            got = tuple(gt_boxes.shape) if isinstance(gt_boxes, Tensor) else type(gt_boxes).__name__
+            raise ValueError(f"gt_boxes must have shape (N={n}, P, 5), got {got}")
+        if not isinstance(gt_valid, Tensor) or gt_valid.dtype != torch.bool or tuple(gt_valid.shape) != tuple(gt_boxes.shape[:2]):
+            got = f"{gt_valid.dtype} {tuple(gt_valid.shape)}" if isinstance(gt_valid, Tensor) else type(gt_valid).__name__
+            raise ValueError(f"gt_valid must be bool with shape {tuple(gt_boxes.shape[:2])}, got {got}")
+        return n
+
+    def _episode_starts(self, td: TensorDictBase, selected, new_episode_mask, n: int) -> list[bool]:
+        if new_episode_mask is not None:
+            mask = torch.as_tensor(new_episode_mask)
+            if mask.dtype != torch.bool or tuple(mask.shape) != (n,):
+                raise ValueError(f"new_episode_mask must be bool with shape ({n},), got {mask.dtype} {tuple(mask.shape)}")
+            return mask.cpu()[list(selected)].tolist()
+        if "step_count" in td.keys():
+            first = (td["step_count"].reshape(n, -1)[:, 0] == 0).cpu()
+            return first[list(selected)].tolist()
+        return [self._envs[e].previous_done if e in self._envs else True for e in selected]
+
+    def _use_camera(self, camera: UnifiedCamera) -> None:
+        """Keep a CPU float64 copy of ``camera`` for the geometry; a new camera is logged again."""
+        if camera is not self._camera_source:
+            self._camera_source = camera
+            self._camera = camera.to("cpu", torch.float64)
+            self._camera_logged = False
+
+    def _set_time(self, step: int | None, episode: int | None = None) -> None:
+        rec = self.experiment
+        if step is not None:
+            rec.set_time("step", sequence=step)
+        if episode is not None:
+            rec.set_time("episode", sequence=episode)
+        rec.set_time("wall_time", duration=time.monotonic() - self._t0)
+
+    def _name_series(self, path: str, names: Sequence[str]) -> None:
+        if path not in self._series:
+            self.experiment.log(path, rr.SeriesLines(names=list(names)), static=True)
+            self._series.add(path)
+
+    def _maybe_flush(self) -> None:
+        if self.flush_every_s is None or time.monotonic() - self._last_flush < self.flush_every_s:
+            return
+        try:
+            self.flush(timeout=30.0)
+        except Exception as exc:  # a slow sink must not stop training
+            warnings.warn(f"RerunLogger: flushing {self.path} failed: {exc}", RuntimeWarning, stacklevel=3)
+
+    def _floor_grid(self) -> rr.LineStrips3D:
+        r = self.floor_half_extent
+        ticks = np.arange(-math.floor(r), math.floor(r) + 1, dtype=np.float64)
+        strips = [np.array([[t, -r, 0.0], [t, r, 0.0]]) for t in ticks] + [np.array([[-r, t, 0.0], [r, t, 0.0]]) for t in ticks]
+        return rr.LineStrips3D(strips, colors=FLOOR_COLOR, radii=0.005)
+
+    def _log_camera(self) -> None:
+        """The viewpoint and the mirror axis (down to the floor), once per camera."""
+        if self._camera_logged:
+            return
+        self._camera_logged = True
+        cam = self._camera
+        centre = cam.center.numpy()
+        axis = cam.rays_to_world(torch.tensor([0.0, 0.0, 1.0], dtype=cam.dtype)).numpy()
+        length = centre[2] / -axis[2] if axis[2] < -1e-6 and centre[2] > 0 else 1.0
+        rec = self.experiment
+        rec.log("world/camera/viewpoint", rr.Points3D([centre], colors=CAMERA_COLOR, radii=0.04, labels=["viewpoint"]))
+        rec.log(
+            "world/camera/mirror_axis",
+            rr.Arrows3D(origins=[centre], vectors=[axis * length], colors=CAMERA_COLOR, radii=0.01, labels=["mirror axis"]),
+        )
+
+    def _log_boxes(self, env: int, name: str, boxes: Tensor, color: Sequence[int], labels: list[str]) -> None:
+        """Boxes (B, 5) as outlines at ``image/env_<env>/<name>`` and as 3D boxes at ``world/env_<env>/<name>``."""
+        rec = self.experiment
+        if len(boxes) == 0:
+            rec.log(f"image/env_{env}/{name}", rr.Clear(recursive=False))
+            rec.log(f"world/env_{env}/{name}", rr.Clear(recursive=False))
+            return
+        strips = outline_strips(self._camera, boxes, self.outline_samples)
+        rec.log(f"image/env_{env}/{name}", rr.LineStrips2D(strips, colors=color, labels=labels, radii=1.0))
+        rec.log(f"world/env_{env}/{name}", boxes3d(boxes, self.box_thickness, color=color, labels=labels))
+
+    def _log_episode_visuals(
+        self, env: int, track: _EnvTrack, one: TensorDictBase, image: Tensor, gt_boxes: Tensor, gt_valid: Tensor
+    ) -> None:
+        """The image, the ground truth and the episode's text, at an episode's first logged step."""
+        rec = self.experiment
+        rec.log(f"image/env_{env}/image", rr.Image(_hwc_uint8(image, f"images[{env}]")).compress(self.jpeg_quality))
+        people = gt_boxes[gt_valid.to(gt_boxes.device)]
+        self._log_boxes(env, "ground_truth", people, GROUND_TRUTH_COLOR, [f"person {k}" for k in range(len(people))])
+        text = f"episode {track.episode}"
+        if "image_index" in one.keys():
+            text += f" on image {int(one['image_index'].reshape(-1)[0])}"
+        rec.log(f"agent/env_{env}/episode", rr.TextLog(text, level="INFO"))
+        track.visuals_pending = False
+
+    def _log_step_visuals(self, env: int, track: _EnvTrack, one: TensorDictBase) -> None:
+        """Outlines, boxes, crop, action, Q-values, reward, IoU and path of one slot's step."""
+        rec = self.experiment
+        keys = one.keys(include_nested=True)
+        iou = float(one["iou"][0])
+        self._log_boxes(env, "agent", one["box"][None], AGENT_COLOR, [f"agent (IoU {iou:.2f})"])
+        if "target_box" in keys:
+            self._log_boxes(env, "target", one["target_box"][None], TARGET_COLOR, ["target"])
+        if "crop_bounds" in keys:
+            bounds = one["crop_bounds"].to(torch.float64).numpy()[None] + PIXEL_OFFSET
+            rec.log(f"image/env_{env}/crop_bounds", rr.Boxes2D(array=bounds, array_format=rr.Box2DFormat.XYXY, colors=CROP_COLOR))
+        rec.log(f"crop/env_{env}", rr.Image(_hwc_uint8(one["pixels"], "td['pixels']")).compress(self.jpeg_quality))
+        rec.log(f"agent/env_{env}/action", rr.TextLog(self.action_names[int(one["action"].argmax())], level="TRACE"))
+        if "action_value" in keys:
+            self._name_series(f"agent/env_{env}/q_values", self.action_names)
+            rec.log(f"agent/env_{env}/q_values", rr.Scalars(one["action_value"].to(torch.float64).numpy()))
+        self._name_series(f"agent/env_{env}/reward", ["reward"])
+        rec.log(f"agent/env_{env}/reward", rr.Scalars(float(one["next", "reward"][0])))
+        self._name_series(f"agent/env_{env}/iou", ["IoU"])
+        rec.log(f"agent/env_{env}/iou", rr.Scalars(iou))
+        self._log_path(env, track)
+
+    def _log_path(self, env: int, track: _EnvTrack) -> None:
+        strip = np.stack(track.path)
+        self.experiment.log(f"world/env_{env}/path", rr.LineStrips3D([strip], colors=PATH_COLOR, radii=0.01, labels=["agent path"]))

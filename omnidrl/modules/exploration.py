@@ -1,0 +1,81 @@
+"""Boltzmann (softmax) exploration, the paper's exploration strategy, as a TensorDict module."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs.utils import ExplorationType, exploration_type
+
+__all__ = ["BoltzmannExploration"]
+
+
+class BoltzmannExploration(TensorDictModuleBase):
+    """Sample ``action`` from softmax(Q / T) over ``action_value``; T anneals linearly.
+
+    Placed after a :class:`torchrl.modules.QValueActor` (like TorchRL's ``EGreedyModule``):
+    under random exploration (the default, and collectors' training mode) it replaces the
+    greedy one-hot ``action`` by a sample; under deterministic/mode exploration
+    (``set_exploration_type(ExplorationType.DETERMINISTIC)``) it leaves the greedy action.
+    Call :meth:`step` once per collected frame batch to anneal the temperature from
+    ``temperature_init`` to ``temperature_end`` over ``annealing_num_steps`` calls.
+
+    Args:
+        temperature_init, temperature_end: T at the start and after annealing (> 0).
+        annealing_num_steps: how many :meth:`step` calls (frames) the annealing takes.
+        action_key, action_value_key: TensorDict keys.
+        generator: an optional ``torch.Generator`` for the samples.
+    """
+
+    def __init__(
+        self,
+        temperature_init: float = 1.0,
+        temperature_end: float = 0.05,
+        annealing_num_steps: int = 100_000,
+        *,
+        action_key="action",
+        action_value_key="action_value",
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__()
+        if not (temperature_init > 0 and temperature_end > 0):
+            raise ValueError(f"temperatures must be > 0, got {temperature_init}, {temperature_end}")
+        if annealing_num_steps < 1:
+            raise ValueError(f"annealing_num_steps must be >= 1, got {annealing_num_steps}")
+        self.in_keys = [action_value_key]
+        self.out_keys = [action_key]
+        self.action_key = action_key
+        self.action_value_key = action_value_key
+        self.temperature_init = float(temperature_init)
+        self.temperature_end = float(temperature_end)
+        self.annealing_num_steps = int(annealing_num_steps)
+        self.generator = generator
+        self.register_buffer("num_steps", torch.zeros((), dtype=torch.long))
+
+    @property
+    def temperature(self) -> float:
+        frac = min(int(self.num_steps) / self.annealing_num_steps, 1.0)
+        return self.temperature_init + frac * (self.temperature_end - self.temperature_init)
+
+    def step(self, frames: int = 1) -> None:
+        """Advance the annealing by ``frames`` steps."""
+        self.num_steps += int(frames)
+
+    def probabilities(self, action_value: torch.Tensor) -> torch.Tensor:
+        """softmax(Q / T) (..., A) at the current temperature."""
+        return torch.softmax(action_value / self.temperature, dim=-1)
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if exploration_type() not in (ExplorationType.RANDOM, None):
+            return tensordict
+        q = tensordict.get(self.action_value_key)
+        if not torch.isfinite(q).all():
+            raise ValueError(f"{self.action_value_key} holds non-finite Q-values")
+        probs = self.probabilities(q.to(torch.float32))
+        flat = probs.reshape(-1, probs.shape[-1])
+        idx = torch.multinomial(flat, 1, generator=self.generator).reshape(probs.shape[:-1])
+        action = tensordict.get(self.action_key)
+        one_hot = torch.nn.functional.one_hot(idx, probs.shape[-1]).to(action.dtype)
+        tensordict.set(self.action_key, one_hot)
+        return tensordict

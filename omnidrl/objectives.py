@@ -1,0 +1,60 @@
+"""Losses beyond TorchRL's: the classification branch's cross-entropy on replayed crops."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+from torchrl.objectives import LossModule
+
+__all__ = ["ClassificationLoss", "pedestrian_labels"]
+
+
+def pedestrian_labels(person_coverage: torch.Tensor, threshold: float = 0.5) -> torch.Tensor:
+    """The classifier's labels (...,) int64 from ``person_coverage`` (..., 1).
+
+    The rule: a crop shows a pedestrian (label 1) when its box holds at least
+    ``threshold`` (half, by default) of some person's image region; otherwise it is
+    background (label 0). Coverage, unlike IoU, keeps the paper's large test starts
+    positive when a person stands inside them, which is what the classifier must tell.
+    """
+    if not 0 < threshold <= 1:
+        raise ValueError(f"threshold must be in (0, 1], got {threshold}")
+    return (person_coverage.squeeze(-1) >= threshold).to(torch.long)
+
+
+class ClassificationLoss(LossModule):
+    """Cross-entropy of the classification branch on crops sampled from the replay buffer.
+
+    Args:
+        classifier: a TensorDictModule reading ``pixels`` and writing ``class_logits`` (..., 2).
+        coverage_threshold: see :func:`pedestrian_labels`.
+        balance: weight the two classes by the inverse of their frequency in the batch
+            (replayed crops are mostly background early in training).
+
+    ``forward(batch)`` returns a TensorDict with ``loss_classification`` (the loss to
+    minimise) and the batch ``accuracy`` and ``positive_fraction`` (detached).
+    The input TensorDict is not modified.
+    """
+
+    def __init__(self, classifier: TensorDictModule, coverage_threshold: float = 0.5, balance: bool = True) -> None:
+        super().__init__()
+        self.classifier = classifier
+        self.coverage_threshold = coverage_threshold
+        self.balance = balance
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        logits = self.classifier(tensordict.select(*self.classifier.in_keys).copy()).get(self.classifier.out_keys[0])
+        labels = pedestrian_labels(tensordict.get("person_coverage"), self.coverage_threshold)
+        weight = None
+        if self.balance:
+            counts = torch.bincount(labels.reshape(-1), minlength=2).to(logits.dtype)
+            weight = torch.where(counts > 0, counts.sum() / (2 * counts.clamp_min(1)), torch.zeros_like(counts))
+        loss = F.cross_entropy(logits.reshape(-1, 2), labels.reshape(-1), weight=weight)
+        with torch.no_grad():
+            acc = (logits.argmax(-1) == labels).to(logits.dtype).mean()
+        return TensorDict(
+            {"loss_classification": loss, "accuracy": acc, "positive_fraction": labels.to(logits.dtype).mean()},
+            batch_size=[],
+        )

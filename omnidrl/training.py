@@ -1,0 +1,368 @@
+"""Factories and helpers that the training recipes wire together.
+
+``make_*`` functions build one part each from a :class:`Preset`; a recipe composes them
+and owns the loop. Swapping a part (network, environment, exploration) is one line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import random
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.modules import EGreedyModule, QValueActor
+from torchrl.objectives import DQNLoss, HardUpdate
+
+from .envs import OmniDetectionEnv
+from .envs.base import BoxSearchEnv
+from .envs.image_box import ImageBoxEnv
+from .modules import BoltzmannExploration, ClassifierHead, DQNNet, MultiTaskNet
+from .objectives import ClassificationLoss
+
+__all__ = [
+    "Preset",
+    "PRESETS",
+    "get_preset",
+    "make_env",
+    "make_network",
+    "make_actor",
+    "make_classifier",
+    "make_exploration",
+    "make_dqn_loss",
+    "make_replay_buffer",
+    "REPLAY_KEYS",
+    "save_checkpoint",
+    "load_checkpoint",
+    "write_json",
+    "seed_everything",
+    "rng_state",
+    "set_rng_state",
+    "EnvFactory",
+    "log_collected",
+    "classifier_scorer",
+    "replay_view",
+    "observation_keys",
+]
+
+
+@dataclass(frozen=True)
+class Preset:
+    """Every knob of a training run. See :data:`PRESETS` for the named ones."""
+
+    name: str
+    crop_size: int = 84
+    num_envs: int = 16
+    total_frames: int = 100_000
+    frames_per_batch: int = 64
+    updates_per_batch: int = 16
+    warmup_frames: int = 2_000
+    buffer_size: int = 30_000
+    memmap_buffer: bool = False
+    batch_size: int = 32
+    lr: float = 1e-4
+    gamma: float = 0.9
+    target_update: int = 1_000  # C: hard target update period, in updates
+    temperature: tuple[float, float] = (1.0, 0.05)  # Boltzmann T, annealed over
+    anneal_frames: int = 60_000  # frames
+    exploration: str = "boltzmann"  # or "egreedy"
+    history_length: int = 10
+    box_features: bool = True
+    max_steps: int = 100
+    train_start: str = "mixed"
+    crop_mode: str = "enclosing"
+    demo_frames: int = 0  # oracle transitions put in the buffer before training
+    cls_mode: str = "alternate"  # "alternate" (the paper) or "sum"
+    cls_weight: float = 1.0
+    eval_every: int = 0  # frames between evaluations on a test subset (0: only at the end)
+    eval_images: int = 0  # images of that subset (0: the whole test split)
+    checkpoint_every: int = 20_000  # frames
+    grad_clip: float = 10.0
+
+    def replace(self, **changes) -> "Preset":
+        unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
+        if unknown:
+            raise ValueError(f"unknown preset fields: {sorted(unknown)}")
+        return dataclasses.replace(self, **changes)
+
+
+PRESETS: dict[str, Preset] = {
+    # seconds: used by the tests
+    "smoke": Preset(
+        name="smoke", crop_size=48, num_envs=4, total_frames=96, frames_per_batch=16, updates_per_batch=2,
+        warmup_frames=16, buffer_size=512, batch_size=8, target_update=10, anneal_frames=64, history_length=2,
+        demo_frames=16, eval_images=2, checkpoint_every=48,
+    ),
+    # the CPU default: at most 30 minutes on a 2-core machine
+    "quick": Preset(name="quick"),
+    # the paper's scale, for a GPU: 224x224 crops, about 1e6 steps, C = 15000, lr 1e-4
+    "paper": Preset(
+        name="paper", crop_size=224, num_envs=32, total_frames=1_000_000, frames_per_batch=128, updates_per_batch=32,
+        warmup_frames=10_000, buffer_size=200_000, memmap_buffer=True, target_update=15_000, anneal_frames=500_000,
+        eval_every=100_000, eval_images=100, checkpoint_every=50_000,
+    ),
+}
+
+
+def get_preset(name: str, **overrides) -> Preset:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+    return PRESETS[name].replace(**overrides) if overrides else PRESETS[name]
+
+
+# ---------------------------------------------------------------------- environment
+def make_env(
+    dataset,
+    preset: Preset,
+    *,
+    kind: str = "omni",
+    mode: str = "train",
+    num_envs: int | None = None,
+    device: str | torch.device = "cpu",
+    seed: int = 0,
+    unwarper=None,
+) -> BoxSearchEnv:
+    """An environment over ``dataset`` (an :class:`omnidrl.data.OmniDataset`).
+
+    ``kind``: ``"omni"`` (:class:`OmniDetectionEnv`), ``"image"`` (Caicedo on the distorted
+    image, "SotA") or ``"panorama"`` (Caicedo on the unwarped panorama, "SotAU"; needs
+    ``unwarper``).
+    """
+    common = dict(
+        num_envs=num_envs or preset.num_envs,
+        crop_size=preset.crop_size,
+        mode=mode,
+        train_start=preset.train_start,
+        history_length=preset.history_length,
+        box_features=preset.box_features,
+        max_steps=preset.max_steps,
+        device=device,
+        seed=seed,
+    )
+    boxes, valid = dataset.boxes()
+    images = dataset.load_images()
+    if kind == "omni":
+        return OmniDetectionEnv(dataset.camera, images, boxes, valid, crop_mode=preset.crop_mode, **common)
+    if kind == "image":
+        return ImageBoxEnv.distorted(dataset.camera, images, boxes, valid, **common)
+    if kind == "panorama":
+        if unwarper is None:
+            raise ValueError("kind='panorama' needs an unwarper")
+        return ImageBoxEnv.panorama(unwarper, images, boxes, valid, **common)
+    raise ValueError(f"kind must be 'omni', 'image' or 'panorama', got {kind!r}")
+
+
+def observation_keys(env: BoxSearchEnv) -> list[str]:
+    """The observation entries a network reads: the crop, then the optional extras."""
+    keys = ["pixels"]
+    if env.history_length:
+        keys.append("action_history")
+    if env.use_box_features:
+        keys.append("box_features")
+    return keys
+
+
+def extra_dim(env: BoxSearchEnv) -> int:
+    spec = env.observation_spec
+    return sum(spec[k].shape[-1] for k in observation_keys(env)[1:])
+
+
+# ---------------------------------------------------------------------- networks
+def make_network(kind: str, env: BoxSearchEnv, preset: Preset) -> torch.nn.Module:
+    """``"multitask"`` (:class:`MultiTaskNet`) or ``"dqn"`` (:class:`DQNNet`) sized for ``env``."""
+    if kind == "multitask":
+        return MultiTaskNet(preset.crop_size, extra_dim(env))
+    if kind == "dqn":
+        return DQNNet(preset.crop_size, extra_dim(env))
+    raise ValueError(f"network must be 'multitask' or 'dqn', got {kind!r}")
+
+
+def make_actor(net: torch.nn.Module, env: BoxSearchEnv) -> QValueActor:
+    """The greedy Q-value actor: writes ``action_value``, ``action`` (one-hot), ``chosen_action_value``."""
+    module = TensorDictModule(net, in_keys=observation_keys(env), out_keys=["action_value"])
+    return QValueActor(module, spec=env.action_spec, action_space="one-hot")
+
+
+def make_classifier(net: MultiTaskNet) -> TensorDictModule:
+    """The classification branch as a TensorDictModule: ``pixels`` → ``class_logits``."""
+    return TensorDictModule(ClassifierHead(net), in_keys=["pixels"], out_keys=["class_logits"])
+
+
+def classifier_scorer(classifier: TensorDictModule) -> Callable[[TensorDictBase], torch.Tensor]:
+    """P(pedestrian) (N,) of the crops of a TensorDict: the start scorer of the test protocol."""
+
+    def score(td: TensorDictBase) -> torch.Tensor:
+        logits = classifier(td.select("pixels").copy()).get("class_logits")
+        return torch.softmax(logits, -1)[..., 1]
+
+    return score
+
+
+def make_exploration(preset: Preset, env: BoxSearchEnv) -> torch.nn.Module:
+    """Boltzmann (the paper) or ε-greedy exploration, annealed over ``preset.anneal_frames``."""
+    t0, t1 = preset.temperature
+    if preset.exploration == "boltzmann":
+        return BoltzmannExploration(t0, t1, preset.anneal_frames)
+    if preset.exploration == "egreedy":
+        return EGreedyModule(env.action_spec, eps_init=1.0, eps_end=0.05, annealing_num_steps=preset.anneal_frames)
+    raise ValueError(f"exploration must be 'boltzmann' or 'egreedy', got {preset.exploration!r}")
+
+
+def make_dqn_loss(actor: QValueActor, preset: Preset) -> tuple[DQNLoss, HardUpdate]:
+    """TorchRL's Double-DQN loss (delayed target) and its hard target updater (every C updates)."""
+    loss = DQNLoss(actor, loss_function="l2", delay_value=True, double_dqn=True, action_space="one-hot")
+    loss.make_value_estimator(gamma=preset.gamma)
+    updater = HardUpdate(loss, value_network_update_interval=preset.target_update)
+    return loss, updater
+
+
+REPLAY_KEYS = ("pixels", "action_history", "box_features", "person_coverage", "action", "iou")
+
+
+def replay_view(data: TensorDictBase) -> TensorDictBase:
+    """The entries of collected data worth storing: observations, action, and the next step's."""
+    root = [k for k in REPLAY_KEYS if k in data.keys()]
+    nxt = [("next", k) for k in ("pixels", "action_history", "box_features", "reward", "done", "terminated", "truncated") if k in data["next"].keys()]
+    return data.select(*root, *nxt)
+
+
+def make_replay_buffer(preset: Preset, scratch_dir: str | os.PathLike | None = None) -> TensorDictReplayBuffer:
+    """A uniform replay buffer; memory-mapped storage under ``scratch_dir`` for big buffers."""
+    if preset.memmap_buffer:
+        storage = LazyMemmapStorage(preset.buffer_size, scratch_dir=scratch_dir)
+    else:
+        storage = LazyTensorStorage(preset.buffer_size)
+    return TensorDictReplayBuffer(storage=storage, batch_size=preset.batch_size)
+
+
+def classification_loss(net: MultiTaskNet) -> ClassificationLoss:
+    return ClassificationLoss(make_classifier(net))
+
+
+# ---------------------------------------------------------------------- checkpoints
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def rng_state() -> dict[str, Any]:
+    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+
+
+def _atomic_write(path: Path, write: Callable[[str], None]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def save_checkpoint(path: str | os.PathLike, state: dict[str, Any]) -> None:
+    """``torch.save`` to a temporary file, then rename: a crash never leaves half a checkpoint."""
+    _atomic_write(Path(path), lambda tmp: torch.save(state, tmp))
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # noqa: BLE001 - any unpickling failure means a bad file
+        raise ValueError(f"{path}: not a readable checkpoint ({exc})") from None
+    if not isinstance(state, dict) or "network" not in state or "config" not in state:
+        raise ValueError(f"{path}: not an OmniDRL checkpoint (no 'network'/'config' entries)")
+    return state
+
+
+def write_json(path: str | os.PathLike, data: dict[str, Any]) -> None:
+    """Write JSON atomically (NaN written as null)."""
+
+    def clean(x):
+        if isinstance(x, float) and not math.isfinite(x):
+            return None
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [clean(v) for v in x]
+        return x
+
+    def write(tmp: str) -> None:
+        with open(tmp, "w") as f:
+            json.dump(clean(data), f, indent=2, sort_keys=True)
+            f.write("\n")
+
+    _atomic_write(Path(path), write)
+
+
+@dataclass
+class EnvFactory:
+    """A picklable recipe for an environment: what multi-process collectors need.
+
+    Calling it loads the dataset by name or path (cached datasets load quickly), takes
+    ``split`` and builds the environment with :func:`make_env`.
+    """
+
+    data: str
+    split: str
+    preset: Preset
+    kind: str = "omni"
+    mode: str = "train"
+    num_envs: int | None = None
+    device: str = "cpu"
+    seed: int = 0
+
+    def __call__(self) -> BoxSearchEnv:
+        from .data.dataset import get_dataset
+        from .data.unwarp import Unwarper
+
+        dataset = get_dataset(self.data, progress=False).split(self.split)
+        unwarper = Unwarper(dataset.camera) if self.kind == "panorama" else None
+        return make_env(dataset, self.preset, kind=self.kind, mode=self.mode, num_envs=self.num_envs,
+                        device=self.device, seed=self.seed, unwarper=unwarper)
+
+
+def log_collected(logger, env: BoxSearchEnv, data: TensorDictBase, step: int, env_index: int = 0) -> None:
+    """Stream one env slot's transitions of a collected batch (N, T) to a :class:`RerunLogger`.
+
+    Images and ground truth are looked up by each transition's ``image_index``, so this
+    stays right across the resets that happened inside the batch.
+    """
+    if data.ndim != 2:
+        raise ValueError(f"data must be a collected batch with dims (N, T), got batch size {tuple(data.batch_size)}")
+    one = data[env_index : env_index + 1]
+    for t in range(one.shape[1]):
+        td = one[:, t]
+        idx = td.get("image_index")
+        logger.log_transition(
+            td, env.camera, env.data_images[idx], env.data_boxes[idx], env.data_valid[idx],
+            step=step - one.shape[1] + t + 1, env_indices=(0,),
+        )
+
+
+def first_images(dataset, n: int):
+    """The dataset restricted to its first ``n`` records (all when n <= 0)."""
+    if n <= 0 or n >= len(dataset):
+        return dataset
+    return type(dataset)(dataset.root, dataset.camera, dataset.records[:n], f"{dataset.name}[:{n}]", dataset.meta)

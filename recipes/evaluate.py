@@ -1,0 +1,123 @@
+"""Evaluate a trained agent (or the greedy IoU oracle) with the paper's test protocol.
+
+    python recipes/evaluate.py --checkpoint logs/multitask_ddqn-quick-s0/checkpoint.pt
+    python recipes/evaluate.py --policy oracle [--data synth-921] [--env omni]
+
+Prints the paper's table, writes ``metrics.json`` and a Rerun recording of every test
+episode to ``--out`` (default: beside the checkpoint, or ``logs/eval-oracle``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+
+from omnidrl.data.dataset import get_dataset
+from omnidrl.envs.oracle import GreedyIoUPolicy
+from omnidrl.evaluation import evaluate, format_paper_table
+from omnidrl.logging import RerunLogger
+from omnidrl.training import (
+    classifier_scorer,
+    first_images,
+    get_preset,
+    load_checkpoint,
+    make_actor,
+    make_classifier,
+    make_env,
+    make_network,
+    write_json,
+)
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    who = p.add_mutually_exclusive_group(required=True)
+    who.add_argument("--checkpoint", help="a checkpoint.pt written by a training recipe")
+    who.add_argument("--policy", choices=("oracle",), help="evaluate the greedy IoU oracle instead")
+    p.add_argument("--data", default=None, help="dataset name or folder (default: the checkpoint's, or synth-921)")
+    p.add_argument("--split", default="test")
+    p.add_argument("--images", type=int, default=0, help="evaluate only the first N images (0: all)")
+    p.add_argument("--env", default=None, choices=("omni", "image", "panorama"), help="oracle only (default omni)")
+    p.add_argument("--preset", default="quick", help="oracle only: the preset giving crop size and episode rules")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--num-envs", type=int, default=64)
+    p.add_argument("--out", default=None)
+    p.add_argument("--no-record", action="store_true", help="do not write a Rerun recording")
+    p.add_argument("--rerun-spawn", action="store_true")
+    p.add_argument("--rerun-connect", default=None, metavar="URL")
+    args = p.parse_args(argv)
+
+    state = None
+    if args.checkpoint:
+        try:
+            state = load_checkpoint(args.checkpoint)
+        except (FileNotFoundError, ValueError) as exc:
+            sys.exit(f"error: {exc}")
+        config = state["config"]
+        preset = get_preset(config["preset"]["name"]).replace(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in config["preset"].items()})
+        kind, data = config["env"], args.data or config["data"]
+        out = Path(args.out or Path(args.checkpoint).parent)
+        name = f"{config['recipe']} ({config['network']}, {kind})"
+    else:
+        preset, kind, data = get_preset(args.preset), args.env or "omni", args.data or "synth-921"
+        out = Path(args.out or f"logs/eval-oracle-{kind}")
+        name = f"oracle ({kind})"
+
+    dataset = get_dataset(data)
+    test_set = first_images(dataset.split(args.split), args.images)
+    if len(test_set) == 0:
+        sys.exit(f"error: the {args.split!r} split of {data} has no images")
+    unwarper = None
+    if kind == "panorama":
+        from omnidrl.data.unwarp import Unwarper
+
+        unwarper = Unwarper(dataset.camera)
+    env = make_env(test_set, preset, kind=kind, mode="eval", num_envs=min(args.num_envs, 6 * len(test_set)),
+                   device=args.device, unwarper=unwarper)
+
+    if state is not None:
+        net = make_network(state["config"]["network"], env, preset)
+        try:
+            net.load_state_dict(state["network"])
+        except RuntimeError as exc:
+            sys.exit(f"error: {args.checkpoint} does not fit a {state['config']['network']} network with crop size "
+                     f"{preset.crop_size} and these inputs ({str(exc).splitlines()[0]})")
+        net.to(args.device).eval()
+        policy = make_actor(net, env)
+        scorer = classifier_scorer(make_classifier(net)) if state["config"]["network"] == "multitask" else None
+        train_steps = state["frames"]
+    else:
+        policy = GreedyIoUPolicy(env)
+        scorer = lambda td: td.get("iou").reshape(-1)  # noqa: E731 - the oracle's "classifier": the true IoU
+        train_steps = 0
+
+    on_step = None
+    logger = None
+    if not args.no_record and kind == "omni":
+        logger = RerunLogger(out.name, out.parent, spawn=args.rerun_spawn, connect=args.rerun_connect,
+                             env_indices=None, file_name="evaluation.rrd", action_names=env.action_names)
+        steps = {"n": 0}
+
+        def on_step(env_, td):
+            steps["n"] += 1
+            logger.log_env_step(env_, td, step=steps["n"])
+
+    threshold = 1e-6 if state is None else 0.5
+    with torch.no_grad():
+        metrics, records = evaluate(env, policy, scorer, select_threshold=threshold, on_step=on_step)
+    metrics["train_steps"] = train_steps
+    if logger is not None:
+        logger.log_eval(metrics)
+        logger.close()
+    write_json(out / ("metrics.json" if state is None else "eval_metrics.json"), {"method": name, "data": data, "split": args.split, **metrics})
+    print(format_paper_table({name: metrics}))
+    extra = {k: round(metrics[k], 4) for k in ("rmse_rho", "rmse_beta", "std_rho", "std_beta", "detections_per_s") if k in metrics}
+    print(extra)
+    return metrics
+
+
+if __name__ == "__main__":
+    main()

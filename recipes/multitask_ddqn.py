@@ -1,0 +1,234 @@
+"""Train the multi-task Double-DQN agent (the paper's "Ours") and evaluate it.
+
+    python recipes/multitask_ddqn.py                      # the CPU preset on synth-921
+    python recipes/multitask_ddqn.py --preset smoke       # seconds
+    python recipes/multitask_ddqn.py --preset paper --device cuda
+
+Writes ``checkpoint.pt``, ``metrics.json`` and ``recording.rrd`` (Rerun) under
+``logs/<run>/``. ``ddqn.py`` (DQN only) and ``caicedo.py`` (the image-domain baseline)
+run this same loop with another network or environment.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import torch
+from tensordict.nn import TensorDictSequential
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from tqdm.auto import tqdm
+
+from omnidrl.data.dataset import get_dataset
+from omnidrl.envs.oracle import GreedyIoUPolicy
+from omnidrl.evaluation import evaluate, format_paper_table
+from omnidrl.logging import RerunLogger
+from omnidrl.objectives import ClassificationLoss
+from omnidrl.training import (
+    PRESETS,
+    EnvFactory,
+    classifier_scorer,
+    first_images,
+    get_preset,
+    load_checkpoint,
+    log_collected,
+    make_actor,
+    make_classifier,
+    make_dqn_loss,
+    make_env,
+    make_exploration,
+    make_network,
+    make_replay_buffer,
+    replay_view,
+    rng_state,
+    save_checkpoint,
+    seed_everything,
+    set_rng_state,
+    write_json,
+)
+
+
+def parse_args(argv, network: str, env_kind: str) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--preset", default="quick", choices=sorted(PRESETS))
+    p.add_argument("--data", default="synth-921", help="a built-in dataset name or a dataset folder")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None, help="run folder (default logs/<recipe>-<preset>-s<seed>)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    p.add_argument("--workers", type=int, default=1, help="collector processes (TorchRL multi-process collectors)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--network", default=network, choices=("multitask", "dqn"))
+    p.add_argument("--env", default=env_kind, choices=("omni", "image", "panorama"), dest="env_kind")
+    p.add_argument("--unwarp", action="store_const", const="panorama", dest="env_kind", help="same as --env panorama")
+    p.add_argument("--demos", type=int, default=None, help="oracle demonstration frames to seed the buffer (preset default)")
+    p.add_argument("--frames", type=int, default=None, help="override the preset's total frames")
+    p.add_argument("--rerun-spawn", action="store_true", help="also open the Rerun viewer")
+    p.add_argument("--rerun-connect", default=None, metavar="URL", help="also stream to a running Rerun viewer")
+    p.add_argument("--rerun-every", type=int, default=1, help="log every k-th step of env 0")
+    p.add_argument("--no-progress", action="store_true")
+    return p.parse_args(argv)
+
+
+def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recipe: str = "multitask_ddqn") -> dict:
+    args = parse_args(argv, network, env_kind)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    overrides = {k: v for k, v in (("demo_frames", args.demos), ("total_frames", args.frames)) if v is not None}
+    preset = get_preset(args.preset, **overrides)
+    if args.env_kind == "panorama":
+        recipe = f"{recipe}-unwarp"
+    run_dir = Path(args.out or f"logs/{recipe}-{preset.name}-s{args.seed}")
+    ckpt_path = run_dir / "checkpoint.pt"
+    if args.resume and not ckpt_path.is_file():
+        sys.exit(f"--resume: no checkpoint at {ckpt_path}")
+    seed_everything(args.seed)
+    show = not args.no_progress
+
+    # data and environments: training slots draw random train images; evaluation walks the test split
+    dataset = get_dataset(args.data, progress=show)
+    train_set, test_set = dataset.split("train"), dataset.split("test")
+    factory = EnvFactory(args.data, "train", preset, kind=args.env_kind, device=args.device, seed=args.seed)
+    unwarper = None
+    if args.env_kind == "panorama":
+        from omnidrl.data.unwarp import Unwarper
+
+        unwarper = Unwarper(dataset.camera)
+    env = make_env(train_set, preset, kind=args.env_kind, device=args.device, seed=args.seed, unwarper=unwarper)
+
+    # model: Q-network (+ classifier sharing the first convolutions), Boltzmann exploration
+    net = make_network(args.network, env, preset).to(args.device)
+    actor = make_actor(net, env)
+    exploration = make_exploration(preset, env)
+    policy = TensorDictSequential(actor, exploration)
+    dqn_loss, target_updater = make_dqn_loss(actor, preset)
+    classifier = make_classifier(net) if args.network == "multitask" else None
+    cls_loss = ClassificationLoss(classifier) if classifier is not None else None
+    optim = torch.optim.Adam(net.parameters(), lr=preset.lr)
+    buffer = make_replay_buffer(preset, scratch_dir=run_dir / "replay")
+
+    frames, updates, start_time = 0, 0, time.time()
+    if args.resume:
+        state = load_checkpoint(ckpt_path)
+        net.load_state_dict(state["network"])
+        dqn_loss.load_state_dict(state["dqn_loss"])
+        optim.load_state_dict(state["optimizer"])
+        exploration.load_state_dict(state["exploration"])
+        frames, updates = state["frames"], state["updates"]
+        set_rng_state(state["rng"])
+        env.rng.set_state(state["env_rng"])
+        start_time -= state["elapsed"]
+
+    config = {"recipe": recipe, "network": args.network, "env": args.env_kind, "data": args.data, "seed": args.seed,
+              "preset": preset.__dict__, "device": args.device, "workers": args.workers}
+    logger = RerunLogger(run_dir.name, run_dir.parent, spawn=args.rerun_spawn, connect=args.rerun_connect,
+                         log_every=args.rerun_every, action_names=env.action_names)
+    logger.log_hparams(config)
+
+    def checkpoint() -> None:
+        save_checkpoint(ckpt_path, {
+            "network": net.state_dict(), "dqn_loss": dqn_loss.state_dict(), "optimizer": optim.state_dict(),
+            "exploration": exploration.state_dict(), "frames": frames, "updates": updates, "rng": rng_state(),
+            "env_rng": env.rng.get_state(), "elapsed": time.time() - start_time, "config": config,
+            "observation": {"crop_size": preset.crop_size, "extra_dim": getattr(net, "extra_dim", 0)},
+        })
+
+    # optional DQfD-style seeding: the oracle's transitions fill the buffer before training
+    if preset.demo_frames and not args.resume:
+        oracle = GreedyIoUPolicy(env)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            demos = env.rollout(preset.demo_frames // env.num_envs + 1, oracle, break_when_any_done=False)
+        buffer.extend(replay_view(demos.reshape(-1))[: preset.demo_frames])
+
+    def update(batch) -> dict:
+        """One Double-DQN step, then (alternately, as in the paper) one classifier step."""
+        out = {}
+        loss_td = dqn_loss(batch)
+        loss = loss_td["loss"]
+        if cls_loss is not None and preset.cls_mode == "sum":
+            c = cls_loss(batch)
+            loss = loss + preset.cls_weight * c["loss_classification"]
+            out["classification_loss"], out["cls_accuracy"] = c["loss_classification"].item(), c["accuracy"].item()
+        optim.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), preset.grad_clip)
+        optim.step()
+        target_updater.step()
+        if cls_loss is not None and preset.cls_mode == "alternate":
+            c = cls_loss(batch)
+            optim.zero_grad()
+            (preset.cls_weight * c["loss_classification"]).backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), preset.grad_clip)
+            optim.step()
+            out["classification_loss"], out["cls_accuracy"] = c["loss_classification"].item(), c["accuracy"].item()
+        out["dqn_loss"] = loss_td["loss"].item()
+        return out
+
+    def run_eval(images: int) -> dict:
+        eval_set = first_images(test_set, images)
+        eval_env = make_env(eval_set, preset, kind=args.env_kind, mode="eval", num_envs=min(64, 6 * len(eval_set)),
+                            device=args.device, seed=args.seed, unwarper=unwarper)
+        scorer = classifier_scorer(classifier) if classifier is not None else None
+        net.eval()
+        metrics, _ = evaluate(eval_env, actor, scorer, progress=show)
+        net.train()
+        metrics["train_steps"] = frames
+        return metrics
+
+    # the loop: collect a batch, store it, learn from uniform replay samples
+    remaining = preset.total_frames - frames
+    if args.workers > 1:
+        collector = MultiSyncCollector([factory] * args.workers, policy, frames_per_batch=preset.frames_per_batch,
+                                       total_frames=max(remaining, preset.frames_per_batch), device=args.device)
+    else:
+        collector = Collector(env, policy, frames_per_batch=preset.frames_per_batch, auto_register_policy_transforms=False,
+                              total_frames=max(remaining, preset.frames_per_batch), device=args.device)
+    bar = tqdm(total=preset.total_frames, initial=frames, desc=f"{recipe} [{preset.name}]", unit="frame", disable=not show)
+    last_ckpt, last_eval, stats = frames, frames, {}
+    with logger:
+        for data in collector:
+            if frames >= preset.total_frames:
+                break
+            frames += data.numel()
+            bar.update(data.numel())
+            if args.workers == 1:
+                log_collected(logger, env, data if data.ndim == 2 else data.unsqueeze(0), frames)
+            buffer.extend(replay_view(data.reshape(-1)))
+            exploration.step(data.numel())
+            if len(buffer) >= preset.warmup_frames:
+                for _ in range(preset.updates_per_batch):
+                    stats = update(buffer.sample().to(args.device))
+                    updates += 1
+                collector.update_policy_weights_()
+            episode_reward = data["next", "reward"][data["next", "done"]].float()
+            logger.log_update(frames, temperature=getattr(exploration, "temperature", None), lr=preset.lr,
+                              replay_fill=len(buffer), updates=updates, mean_q=data["chosen_action_value"].mean().item(),
+                              **stats)
+            bar.set_postfix(loss=f"{stats.get('dqn_loss', float('nan')):.3f}", T=f"{exploration.temperature:.2f}"
+                            if hasattr(exploration, "temperature") else "", trig=f"{episode_reward.mean().item():.1f}"
+                            if episode_reward.numel() else "")
+            if preset.eval_every and frames - last_eval >= preset.eval_every:
+                logger.log_eval(run_eval(preset.eval_images), frames)
+                last_eval = frames
+            if frames - last_ckpt >= preset.checkpoint_every:
+                checkpoint()
+                last_ckpt = frames
+        collector.shutdown()
+        bar.close()
+        checkpoint()
+        train_seconds = time.time() - start_time
+        metrics = run_eval(0)
+        metrics.update(train_seconds=train_seconds, updates=updates, seed=args.seed, preset=preset.name,
+                       network=args.network, env=args.env_kind, data=args.data)
+        logger.log_eval({k: v for k, v in metrics.items() if isinstance(v, (int, float))}, frames)
+    write_json(run_dir / "metrics.json", metrics)
+    print(format_paper_table({f"{recipe} ({args.network}, {args.env_kind})": metrics}))
+    print(f"wrote {run_dir}/checkpoint.pt, metrics.json, recording.rrd")
+    return metrics
+
+
+if __name__ == "__main__":
+    main()
