@@ -57,9 +57,9 @@ def main() -> None:
     torch_float_rate = rate(lambda: unwarper.unwarp_batch(float_batch), args.batch, args.seconds, sync)
     print(f"input {args.image_size}x{args.image_size} -> panorama {args.width}x{args.height}, "
           f"torch threads {torch.get_num_threads()}, device {device}")
-    print(f"cv2.remap, single image          : {cv_rate:8.1f} panoramas/s")
-    print(f"torch grid_sample, batch {args.batch:<3d} uint8 : {torch_rate:8.1f} panoramas/s")
-    print(f"torch grid_sample, batch {args.batch:<3d} float : {torch_float_rate:8.1f} panoramas/s")
+    print(f"cv2.remap, single image            : {cv_rate:8.1f} panoramas/s")
+    print(f"torch grid_sample, batch {args.batch:<3d}uint8: {torch_rate:8.1f} panoramas/s")
+    print(f"torch grid_sample, batch {args.batch:<3d}float: {torch_float_rate:8.1f} panoramas/s")
 
 
 if __name__ == "__main__":

@@ -27,7 +27,8 @@ from torchrl.objectives import DQNLoss, HardUpdate
 from .envs import OmniDetectionEnv
 from .envs.base import BoxSearchEnv
 from .envs.image_box import ImageBoxEnv
-from .modules import BoltzmannExploration, ClassifierHead, DQNNet, MultiTaskNet
+from .envs.oracle import GreedyIoUPolicy
+from .modules import BoltzmannExploration, ClassifierHead, DQNNet, GuidedExploration, MultiTaskNet
 from .objectives import ClassificationLoss
 
 __all__ = [
@@ -39,6 +40,7 @@ __all__ = [
     "make_actor",
     "make_classifier",
     "make_exploration",
+    "make_guided_exploration",
     "make_dqn_loss",
     "make_replay_buffer",
     "REPLAY_KEYS",
@@ -82,6 +84,8 @@ class Preset:
     train_start: str = "mixed"
     crop_mode: str = "enclosing"
     demo_frames: int = 0  # oracle transitions put in the buffer before training
+    guided: tuple[float, float] = (0.0, 0.0)  # guided exploration: P(oracle's positive action), annealed over
+    guided_frames: int = 50_000  # frames
     cls_mode: str = "alternate"  # "alternate" (the paper) or "sum"
     cls_weight: float = 1.0
     eval_every: int = 0  # frames between evaluations on a test subset (0: only at the end)
@@ -103,8 +107,9 @@ PRESETS: dict[str, Preset] = {
         warmup_frames=16, buffer_size=512, batch_size=8, target_update=10, anneal_frames=64, history_length=2,
         demo_frames=16, eval_images=2, checkpoint_every=48,
     ),
-    # the CPU default: at most 30 minutes on a 2-core machine
-    "quick": Preset(name="quick"),
+    # the CPU default: at most 30 minutes on a 2-core machine (one core per run)
+    "quick": Preset(name="quick", total_frames=100_000, updates_per_batch=8, lr=2.5e-4, buffer_size=40_000,
+                    anneal_frames=50_000, demo_frames=5_000, guided=(0.5, 0.05)),
     # the paper's scale, for a GPU: 224x224 crops, about 1e6 steps, C = 15000, lr 1e-4
     "paper": Preset(
         name="paper", crop_size=224, num_envs=32, total_frames=1_000_000, frames_per_batch=128, updates_per_batch=32,
@@ -216,6 +221,14 @@ def make_exploration(preset: Preset, env: BoxSearchEnv) -> torch.nn.Module:
     if preset.exploration == "egreedy":
         return EGreedyModule(env.action_spec, eps_init=1.0, eps_end=0.05, annealing_num_steps=preset.anneal_frames)
     raise ValueError(f"exploration must be 'boltzmann' or 'egreedy', got {preset.exploration!r}")
+
+
+def make_guided_exploration(preset: Preset, env: BoxSearchEnv) -> GuidedExploration | None:
+    """Caicedo & Lazebnik's guided exploration with the oracle's positive actions (None when off)."""
+    p0, p1 = preset.guided
+    if p0 <= 0 and p1 <= 0:
+        return None
+    return GuidedExploration(GreedyIoUPolicy(env, mode="positive", generator=env.rng), p0, p1, preset.guided_frames)
 
 
 def make_dqn_loss(actor: QValueActor, preset: Preset) -> tuple[DQNLoss, HardUpdate]:
@@ -334,7 +347,7 @@ class EnvFactory:
     seed: int = 0
 
     def __call__(self) -> BoxSearchEnv:
-        from .data.dataset import get_dataset
+        from .data import get_dataset
         from .data.unwarp import Unwarper
 
         dataset = get_dataset(self.data, progress=False).split(self.split)

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-from omnidrl.data.dataset import get_dataset
+from omnidrl.data import get_dataset
 from omnidrl.envs.oracle import GreedyIoUPolicy
 from omnidrl.evaluation import evaluate, format_paper_table
 from omnidrl.logging import RerunLogger

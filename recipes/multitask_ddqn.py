@@ -22,7 +22,7 @@ from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
-from omnidrl.data.dataset import get_dataset
+from omnidrl.data import get_dataset
 from omnidrl.envs.oracle import GreedyIoUPolicy
 from omnidrl.evaluation import evaluate, format_paper_table
 from omnidrl.logging import RerunLogger
@@ -40,6 +40,7 @@ from omnidrl.training import (
     make_dqn_loss,
     make_env,
     make_exploration,
+    make_guided_exploration,
     make_network,
     make_replay_buffer,
     replay_view,
@@ -65,7 +66,9 @@ def parse_args(argv, network: str, env_kind: str) -> argparse.Namespace:
     p.add_argument("--env", default=env_kind, choices=("omni", "image", "panorama"), dest="env_kind")
     p.add_argument("--unwarp", action="store_const", const="panorama", dest="env_kind", help="same as --env panorama")
     p.add_argument("--demos", type=int, default=None, help="oracle demonstration frames to seed the buffer (preset default)")
+    p.add_argument("--guided", type=float, default=None, help="initial probability of guided (oracle) exploration")
     p.add_argument("--frames", type=int, default=None, help="override the preset's total frames")
+    p.add_argument("--eval-images", type=int, default=0, help="final evaluation on the first N test images (0: all)")
     p.add_argument("--rerun-spawn", action="store_true", help="also open the Rerun viewer")
     p.add_argument("--rerun-connect", default=None, metavar="URL", help="also stream to a running Rerun viewer")
     p.add_argument("--rerun-every", type=int, default=1, help="log every k-th step of env 0")
@@ -78,7 +81,11 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
     if args.threads:
         torch.set_num_threads(args.threads)
     overrides = {k: v for k, v in (("demo_frames", args.demos), ("total_frames", args.frames)) if v is not None}
+    if args.guided is not None:
+        overrides["guided"] = (args.guided, min(args.guided, PRESETS[args.preset].guided[1]))
     preset = get_preset(args.preset, **overrides)
+    if args.workers > 1 and max(preset.guided) > 0:
+        sys.exit("--workers > 1 needs guided exploration off (--guided 0): the oracle reads the env in this process")
     if args.env_kind == "panorama":
         recipe = f"{recipe}-unwarp"
     run_dir = Path(args.out or f"logs/{recipe}-{preset.name}-s{args.seed}")
@@ -103,7 +110,8 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
     net = make_network(args.network, env, preset).to(args.device)
     actor = make_actor(net, env)
     exploration = make_exploration(preset, env)
-    policy = TensorDictSequential(actor, exploration)
+    guided = make_guided_exploration(preset, env)  # oracle-guided actions, Caicedo & Lazebnik's trick
+    policy = TensorDictSequential(actor, exploration, *([guided] if guided is not None else []))
     dqn_loss, target_updater = make_dqn_loss(actor, preset)
     classifier = make_classifier(net) if args.network == "multitask" else None
     cls_loss = ClassificationLoss(classifier) if classifier is not None else None
@@ -117,6 +125,8 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
         dqn_loss.load_state_dict(state["dqn_loss"])
         optim.load_state_dict(state["optimizer"])
         exploration.load_state_dict(state["exploration"])
+        if guided is not None:
+            guided.load_state_dict(state["guided"], strict=False)
         frames, updates = state["frames"], state["updates"]
         set_rng_state(state["rng"])
         env.rng.set_state(state["env_rng"])
@@ -131,7 +141,7 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
     def checkpoint() -> None:
         save_checkpoint(ckpt_path, {
             "network": net.state_dict(), "dqn_loss": dqn_loss.state_dict(), "optimizer": optim.state_dict(),
-            "exploration": exploration.state_dict(), "frames": frames, "updates": updates, "rng": rng_state(),
+            "exploration": exploration.state_dict(), "guided": guided.state_dict() if guided is not None else {}, "frames": frames, "updates": updates, "rng": rng_state(),
             "env_rng": env.rng.get_state(), "elapsed": time.time() - start_time, "config": config,
             "observation": {"crop_size": preset.crop_size, "extra_dim": getattr(net, "extra_dim", 0)},
         })
@@ -198,6 +208,8 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
                 log_collected(logger, env, data if data.ndim == 2 else data.unsqueeze(0), frames)
             buffer.extend(replay_view(data.reshape(-1)))
             exploration.step(data.numel())
+            if guided is not None:
+                guided.step(data.numel())
             if len(buffer) >= preset.warmup_frames:
                 for _ in range(preset.updates_per_batch):
                     stats = update(buffer.sample().to(args.device))
@@ -220,7 +232,7 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
         bar.close()
         checkpoint()
         train_seconds = time.time() - start_time
-        metrics = run_eval(0)
+        metrics = run_eval(args.eval_images)
         metrics.update(train_seconds=train_seconds, updates=updates, seed=args.seed, preset=preset.name,
                        network=args.network, env=args.env_kind, data=args.data)
         logger.log_eval({k: v for k, v in metrics.items() if isinstance(v, (int, float))}, frames)

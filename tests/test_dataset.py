@@ -1,8 +1,10 @@
 """The on-disk dataset format: round trips, validation errors, built-in dataset caching and generation."""
 
+import importlib.util
 import json
 import math
 import os
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -11,6 +13,7 @@ import torch
 
 from omnidrl.camera import UnifiedCamera, look_down_pose
 from omnidrl.data import dataset as ds
+from omnidrl.data import render
 from omnidrl.data.dataset import (
     DatasetError,
     DatasetSpec,
@@ -332,7 +335,6 @@ def test_builtin_cache_and_atomic_build(tmp_path, camera, monkeypatch):
 
 
 def test_build_synthetic_is_deterministic(tmp_path):
-    render = pytest.importorskip("omnidrl.data.render")
     camera = render.synthetic_camera(image_size=SIZE)
     a = ds.build_synthetic(tmp_path / "a", 6, seed=3, image_size=SIZE, num_people=(1, 2), progress=False)
     b = ds.build_synthetic(tmp_path / "b", 6, seed=3, image_size=SIZE, num_people=(1, 2), camera=camera, progress=False)
@@ -349,3 +351,33 @@ def test_build_synthetic_is_deterministic(tmp_path):
     scene = render.SceneRenderer(camera, render.RenderConfig(image_size=SIZE, num_people=(1, 2))).render(seeds[4])
     assert [p.box for p in a.records[4].people] == [tuple(float(x) for x in p.box) for p in scene.people]
     assert torch.equal(a.load_image(4), scene.image)
+
+
+def test_sample_camera_ranges():
+    fixed = ds.sample_camera(96, seed=0, xi=0.8, height=1.5, k1=0.01)
+    reference = render.synthetic_camera(96, xi=0.8, height=1.5, distortion=(0.01, 0.0, 0.0, 0.0))
+    for name in ("K", "D", "xi", "camera_from_world"):
+        assert torch.equal(getattr(fixed, name), getattr(reference, name))
+    drawn = [ds.sample_camera(96, seed=s, xi=(0.8, 1.0), height=(1.1, 1.6), focal=(20.0, 30.0)) for s in (0, 0, 1)]
+    for cam in drawn:
+        assert 0.8 <= cam.xi.item() <= 1.0 and 1.1 <= cam.center[2].item() <= 1.6 and 20 <= cam.K[0, 0].item() <= 30
+    assert torch.equal(drawn[0].K, drawn[1].K) and drawn[0].xi == drawn[1].xi
+    assert drawn[0].xi != drawn[2].xi
+    with pytest.raises(ValueError, match="xi range"):
+        ds.sample_camera(96, xi=(1.0, 0.8))
+
+
+def test_make_dataset_recipe_smoke(tmp_path):
+    path = Path(__file__).resolve().parents[1] / "recipes" / "make_dataset.py"
+    spec = importlib.util.spec_from_file_location("make_dataset", path)
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    out = tmp_path / "made"
+    recipe.main(["--out", str(out), "--num-images", "3", "--seed", "2", "--people", "0", "2", "--image-size", "64",
+                 "--xi", "0.85", "0.95", "--camera-height", "1.4", "--test-fraction", "0.34", "--image-format", "jpg"])
+    data = load_dataset(out)
+    assert len(data) == 3 and [r.split for r in data.records].count("test") == 1
+    assert all(r.file.endswith(".jpg") and len(r.people) <= 2 for r in data.records)
+    assert 0.85 <= data.camera.xi.item() <= 0.95 and data.camera.center[2].item() == pytest.approx(1.4)
+    with pytest.raises(SystemExit):
+        recipe.parse_args(["--out", str(out), "--num-images", "3", "--seed", "2", "--xi", "1", "2", "3"])

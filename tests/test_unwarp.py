@@ -9,7 +9,7 @@ import torch
 
 from omnidrl.camera import UnifiedCamera, look_down_pose
 from omnidrl.data.unwarp import Unwarper
-from omnidrl.geometry import box_corners, box_mask
+from omnidrl.geometry import box_corners, box_mask, box_outline
 
 HEIGHT = 1.3  # viewpoint above the floor, metres
 
@@ -193,6 +193,11 @@ def test_box_to_panorama_encloses_box_points(unwarper):
     assert (rect[0, 2] - rect[0, 0]).item() == pytest.approx(2 * half * 256 / (2 * math.pi), abs=1e-9)
 
 
+def signed_area(p):
+    """Shoelace area of a closed polygon (K, 2); its sign is the orientation."""
+    return 0.5 * (p[:, 0] * p.roll(-1, 0)[:, 1] - p.roll(-1, 0)[:, 0] * p[:, 1]).sum()
+
+
 def test_rect_outline_encloses_projected_box(camera, unwarper):
     boxes = BOXES[[0, 1, 2]]
     outline = unwarper.panorama_rect_to_pixels(unwarper.box_to_panorama(boxes), samples=64)
@@ -203,9 +208,4 @@ def test_rect_outline_encloses_projected_box(camera, unwarper):
         dist = [cv2.pointPolygonTest(poly, (float(x), float(y)), True) for x, y in pixels[k].tolist()]
         assert min(dist) > -0.05  # inside, up to the polygon's sampling of the curved sides
         # same orientation as geometry.box_outline (x1 -> x2 -> x4 -> x3)
-        from omnidrl.geometry import box_outline
-
-        def signed_area(p):
-            return 0.5 * (p[:, 0] * p.roll(-1, 0)[:, 1] - p.roll(-1, 0)[:, 0] * p[:, 1]).sum()
-
         assert torch.sign(signed_area(outline[k])) == torch.sign(signed_area(box_outline(camera, boxes[k])))

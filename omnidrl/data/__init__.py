@@ -1,4 +1,4 @@
-"""Data: synthetic omnidirectional scenes (and, later, datasets)."""
+"""Data: synthetic omnidirectional scenes, the on-disk dataset format, and unwarping."""
 
 from .render import (
     PART_KINDS,
@@ -20,3 +20,16 @@ from .render import (
     person_parts,
     synthetic_camera,
 )
+from .dataset import (
+    BUILTIN_DATASETS,
+    DatasetError,
+    DatasetSpec,
+    ImageRecord,
+    OmniDataset,
+    PersonRecord,
+    build_synthetic,
+    get_dataset,
+    load_dataset,
+    write_dataset,
+)
+from .unwarp import Unwarper

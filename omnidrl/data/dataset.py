@@ -32,7 +32,7 @@ import os
 import shutil
 import struct
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Iterable, Sequence
 
@@ -588,7 +588,10 @@ def default_cache_dir() -> Path:
 
 
 def _spec_json(spec: DatasetSpec) -> dict:
-    return json.loads(json.dumps(dataclasses.asdict(spec)))
+    """The settings that determine a built-in's content, as stored in its ``meta["builtin"]``."""
+    settings = dataclasses.asdict(spec)
+    del settings["description"]
+    return json.loads(json.dumps(settings))
 
 
 def get_dataset(name_or_path: str | os.PathLike, cache_dir: str | os.PathLike | None = None, progress: bool = True) -> OmniDataset:

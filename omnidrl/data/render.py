@@ -18,11 +18,13 @@ The mirror images a ray when its polar angle θ from the mirror axis (the camera
 axis see the camera body (a grey disc); everything else is black (the outer disc).
 
 Shading is linear RGB: albedo (procedural patterns: tiles, planks, carpet, stripes,
-checks, posters) times an ambient term plus Lambertian point lights with distance
-fall-off, contact shadows on the floor, emissive light panels, windows and screens. An
-exposure factor is drawn per scene, the result is sRGB encoded, then optionally blurred
-(Gaussian, ``blur`` pixels), given Gaussian noise (``noise``, in [0, 1] units) and
-JPEG-compressed (``jpeg_quality``); the outer disc is black in the final image.
+checks, posters) times an ambient term plus Lambertian point lights with a soft
+inverse-square fall-off, soft contact shadows on the floor, emissive light panels,
+windows and screens (no cast shadows). An exposure factor is drawn per scene and the
+result is encoded with gamma 2 (display value = √linear, material colours are given as
+display values). Gaussian noise (``noise``, in [0, 1] display units) is added to the
+imaged pixels, then the image is optionally blurred (Gaussian, ``blur`` pixels) and
+JPEG-compressed (``jpeg_quality``); the outer disc is exactly black in the final image.
 
 People
 ------
@@ -47,7 +49,8 @@ region (:func:`omnidrl.geometry.box_mask`) contains every pixel of the person:
    contain every such q: ``|q · t| ≤ w / 2`` (t the tangent of β) and ``0 ≤ q_z ≤ h``.
 3. ``q · t`` and ``q_z`` are linear-fractional in p, so their extremes over a convex
    primitive lie on its generating set: the 8 corners of a box, the two spheres of a
-   capsule, the rims of a cylinder, the surface of an ellipsoid (sampled densely).
+   capsule, the rims of a cylinder, the surface of an ellipsoid (sampled on a 12 × 24
+   grid: the error, under 1 % of a radius, is far below the margin).
    β is moved three times to centre the tangential extremes, then
    ``w = 2 max |q · t| + 2 margin`` and ``h = max q_z + margin`` (``box_margin``, 1 cm).
 
@@ -63,7 +66,9 @@ A scene is fully determined by an integer seed and the :class:`RenderConfig`
 same scene through any calibration). Rendering is vectorised in torch float32: rays,
 field of view and an 8 × 8 pixel tile grid are cached per renderer; each primitive is only
 tested on the tiles whose angular cone meets its bounding sphere's cone, with all
-(primitive, pixel) pairs of one kind intersected in one batch.
+(primitive, pixel) pairs of one kind intersected in one batch. Equal depths go to the
+primitive listed last (people after furniture). Post-processing (blur, JPEG) runs in
+OpenCV on the CPU.
 """
 
 from __future__ import annotations
@@ -71,7 +76,7 @@ from __future__ import annotations
 import colorsys
 import math
 import numbers
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
@@ -588,7 +593,7 @@ def _part_bottom(kind: str, p) -> float:
     return p[3]
 
 
-def _unit_sphere(lat: int = 16, lon: int = 32) -> np.ndarray:
+def _unit_sphere(lat: int = 12, lon: int = 24) -> np.ndarray:
     theta = (np.arange(lat) + 0.5) / lat * np.pi
     phi = np.arange(lon) / lon * 2 * np.pi
     t, f = np.meshgrid(theta, phi, indexing="ij")
@@ -596,40 +601,48 @@ def _unit_sphere(lat: int = 16, lon: int = 32) -> np.ndarray:
     return np.concatenate((pts, [[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]]))
 
 
-_SPHERE = _unit_sphere()
-_CIRCLE = np.stack((np.cos(np.arange(64) / 64 * 2 * np.pi), np.sin(np.arange(64) / 64 * 2 * np.pi)), -1)
+_SPHERE = _unit_sphere()  # sampling error r (1 - cos 7.5°) < 0.009 r, far below the box margin
+_CIRCLE = np.stack((np.cos(np.arange(48) / 48 * 2 * np.pi), np.sin(np.arange(48) / 48 * 2 * np.pi)), -1)
+_CORNERS = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], dtype=np.float64)
 
 
-def _part_points(part: Part) -> np.ndarray:
-    """Points ``(k, 3)`` generating the part's convex hull (sampled for curved surfaces)."""
-    p = part.params
-    if part.kind in ("box", "ellipsoid"):
-        c, s = math.cos(p[6]), math.sin(p[6])
-        if part.kind == "box":
-            local = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], dtype=np.float64) * p[3:6]
-        else:
-            local = _SPHERE * p[3:6]
-        x = c * local[:, 0] - s * local[:, 1] + p[0]
-        y = s * local[:, 0] + c * local[:, 1] + p[1]
-        return np.stack((x, y, local[:, 2] + p[2]), -1)
-    if part.kind == "capsule":
-        return np.concatenate((np.asarray(p[0:3]) + p[6] * _SPHERE, np.asarray(p[3:6]) + p[6] * _SPHERE))
-    rim = np.asarray(p[0:2]) + p[2] * _CIRCLE
-    return np.concatenate([np.concatenate((rim, np.full((len(rim), 1), z)), -1) for z in (p[3], p[4])])
+class _Hull:
+    """Points generating a set of parts' convex hulls, and the exact support along a direction."""
 
+    def __init__(self, parts: Sequence[Part]) -> None:
+        by_kind = {k: np.array([p.params for p in parts if p.kind == k], dtype=np.float64).reshape(-1, _PARAM_COUNT[k]) for k in PART_KINDS}
+        pts = []
+        for kind in ("box", "ellipsoid"):
+            p = by_kind[kind]
+            local = (_CORNERS if kind == "box" else _SPHERE)[None] * p[:, None, 3:6]  # (n, k, 3)
+            c, s = np.cos(p[:, 6:7]), np.sin(p[:, 6:7])
+            x = c * local[..., 0] - s * local[..., 1] + p[:, 0:1]
+            y = s * local[..., 0] + c * local[..., 1] + p[:, 1:2]
+            pts.append(np.stack((x, y, local[..., 2] + p[:, 2:3]), -1).reshape(-1, 3))
+        cap = by_kind["capsule"]
+        for ends in (cap[:, 0:3], cap[:, 3:6]):  # a capsule is the hull of its two end spheres
+            pts.append((ends[:, None] + cap[:, None, 6:7] * _SPHERE[None]).reshape(-1, 3))
+        cyl = by_kind["cylinder"]
+        rim = cyl[:, None, 0:2] + cyl[:, None, 2:3] * _CIRCLE[None]  # (n, 48, 2)
+        for z in (cyl[:, 3], cyl[:, 4]):
+            pts.append(np.concatenate((rim, np.broadcast_to(z[:, None, None], rim.shape[:2] + (1,))), -1).reshape(-1, 3))
+        self.points = np.concatenate(pts)
+        self.corners = pts[0]
+        self.by_kind = by_kind
 
-def _part_min_along(part: Part, n: np.ndarray) -> float:
-    """Exact ``min x · n`` over the part for a horizontal unit vector ``n`` (3,)."""
-    p = part.params
-    if part.kind == "box":
-        return float((_part_points(part) @ n).min())
-    if part.kind == "ellipsoid":
-        c, s = math.cos(p[6]), math.sin(p[6])
-        local = np.array([c * n[0] + s * n[1], -s * n[0] + c * n[1], n[2]])  # n in the part frame
-        return float(np.dot(p[0:3], n) - np.linalg.norm(local * p[3:6]))
-    if part.kind == "capsule":
-        return float(min(np.dot(p[0:3], n), np.dot(p[3:6], n)) - p[6])
-    return float(p[0] * n[0] + p[1] * n[1] - p[2] * math.hypot(n[0], n[1]))
+    def min_along(self, n: np.ndarray) -> float:
+        """Exact ``min x · n`` over the parts for a horizontal unit vector ``n`` (3,)."""
+        k = self.by_kind
+        values = [self.corners @ n]
+        e = k["ellipsoid"]
+        local = np.stack((np.cos(e[:, 6]) * n[0] + np.sin(e[:, 6]) * n[1], -np.sin(e[:, 6]) * n[0] + np.cos(e[:, 6]) * n[1],
+                          np.full(len(e), n[2])), 1)  # n in each ellipsoid's frame
+        values.append(e[:, 0:3] @ n - np.linalg.norm(local * e[:, 3:6], axis=1))
+        c = k["capsule"]
+        values.append(np.minimum(c[:, 0:3] @ n, c[:, 3:6] @ n) - c[:, 6])
+        y = k["cylinder"]
+        values.append(y[:, 0:2] @ n[:2] - y[:, 2] * math.hypot(n[0], n[1]))
+        return float(min(v.min() for v in values if len(v)))
 
 
 def person_box(parts: Sequence[Part], viewpoint, margin: float = 0.01, iterations: int = 3) -> tuple[float, float, float, float, float]:
@@ -643,12 +656,13 @@ def person_box(parts: Sequence[Part], viewpoint, margin: float = 0.01, iteration
     if len(parts) == 0:
         raise ValueError("parts must hold at least one Part")
     c = np.asarray(torch.as_tensor(viewpoint).detach().cpu(), dtype=np.float64).reshape(3)
-    pts = np.concatenate([_part_points(p) for p in parts])
+    hull = _Hull(parts)
+    pts = hull.points
     beta = math.atan2(pts[:, 1].mean(), pts[:, 0].mean())
     for step in range(iterations + 1):
         n = np.array([math.cos(beta), math.sin(beta), 0.0])
         tangent = np.array([-math.sin(beta), math.cos(beta), 0.0])
-        rho = min(_part_min_along(p, n) for p in parts)
+        rho = hull.min_along(n)
         cn = float(c @ n)
         depth = pts @ n - cn
         if rho - cn <= 1e-6 or (depth <= 0).any():
@@ -789,7 +803,7 @@ def _sample_people(rng, config: RenderConfig, room: Room) -> list[PersonSpec]:
             rho = rng.uniform(*config.person_rho)
             beta = rng.uniform(-math.pi, math.pi)
             x, y = rho * math.cos(beta), rho * math.sin(beta)
-            if room.contains(x, y, 0.45) and all(math.hypot(x - a, y - b) > 0.75 for a, b in feet):
+            if room.contains(x, y, 0.5) and all(math.hypot(x - a, y - b) > 0.75 for a, b in feet):
                 feet.append((x, y))
                 break
         else:
@@ -1115,7 +1129,7 @@ def _window(rng, lay: _Layout) -> list[Part]:
         return []
     sky = _jitter(rng, _pick(rng, ((0.75, 0.85, 1.0), (0.9, 0.92, 0.95), (0.6, 0.75, 0.95))), 0.05)
     pc.box(0, 0, 0.85, 2.25, w / 2 + 0.05, 0.015, Material((0.85, 0.85, 0.85)))
-    pc.box(0, 0.015, 0.9, 2.2, w / 2, 0.005, Material(sky, None, "solid", 0.1, emission=float(rng.uniform(1.2, 2.2))))
+    pc.box(0, 0.015, 0.9, 2.2, w / 2, 0.005, Material(sky, None, "solid", 0.1, emission=float(rng.uniform(0.7, 1.3))))
     pc.box(0, 0.022, 0.9, 2.2, 0.02, 0.004, Material((0.85, 0.85, 0.85)))
     return pc.parts
 
@@ -1171,33 +1185,33 @@ def _sample_lights(rng, style: str, room: Room) -> tuple[list[Light], list[Part]
             parts.append(Part("box", (x, y, room.height - 0.01, hx, hy, 0.01, 0.0), panel))
             spots.append((x, y))
     order = rng.permutation(len(spots))[: int(rng.integers(2, 5))]
-    total = rng.uniform(1.6, 2.4)
+    total = rng.uniform(7.0, 10.0)
     lights = [Light((spots[k][0], spots[k][1], room.height - 0.3), float(total / len(order))) for k in order]
     return lights, parts
 
 
 # ---------------------------------------------------------------------------- ray casting kernels
-# Each kernel takes the viewpoint o (3,), ray directions d (N, 3) and packed parameters
-# q (N, k) of the primitive paired with each ray; hit kernels return t (N,) (inf: miss),
-# surface kernels return world normals (N, 3) and pattern coordinates uv (N, 2) in metres.
-def _to_part_frame(o: Tensor, d: Tensor, q: Tensor):
-    cs, sn = q[:, 6], q[:, 7]
-    px, py, pz = o[0] - q[:, 0], o[1] - q[:, 1], o[2] - q[:, 2]
-    dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
-    return (cs * px + sn * py, cs * py - sn * px, pz), (cs * dx + sn * dy, cs * dy - sn * dx, dz)
+# Kernels work on structure-of-arrays tensors: the viewpoint o as three floats, ray
+# directions d (3, N) and the packed parameters q (k, N) of the primitive paired with each
+# ray. Hit kernels return t (N,) (inf: miss); surface kernels return world normals (3, N)
+# and pattern coordinates uv (2, N) in metres.
+def _to_part_frame(o, d: Tensor, q: Tensor):
+    cs, sn = q[6], q[7]
+    px, py, pz = o[0] - q[0], o[1] - q[1], o[2] - q[2]
+    return (cs * px + sn * py, cs * py - sn * px, pz), (cs * d[0] + sn * d[1], cs * d[1] - sn * d[0], d[2])
 
 
 def _to_world(q: Tensor, nx: Tensor, ny: Tensor, nz: Tensor) -> Tensor:
-    cs, sn = q[:, 6], q[:, 7]
-    n = torch.stack((cs * nx - sn * ny, sn * nx + cs * ny, nz), 1)
-    return n / torch.linalg.vector_norm(n, dim=1, keepdim=True)
+    cs, sn = q[6], q[7]
+    n = torch.stack((cs * nx - sn * ny, sn * nx + cs * ny, nz))
+    return n * torch.rsqrt((n * n).sum(0))
 
 
 def _hit_box(o, d, q):  # q: cx, cy, cz, hx, hy, hz, cos, sin
     lp, ld = _to_part_frame(o, d, q)
     near = far = None
     for i in range(3):
-        h, inv = q[:, 3 + i], 1.0 / ld[i]
+        h, inv = q[3 + i], 1.0 / ld[i]
         t1, t2 = (-h - lp[i]) * inv, (h - lp[i]) * inv
         lo, hi = torch.minimum(t1, t2), torch.maximum(t1, t2)
         near = lo if near is None else torch.maximum(near, lo)
@@ -1207,19 +1221,23 @@ def _hit_box(o, d, q):  # q: cx, cy, cz, hx, hy, hz, cos, sin
 
 def _surface_box(o, d, t, q):
     lp, ld = _to_part_frame(o, d, q)
-    hit = torch.stack([lp[i] + t * ld[i] for i in range(3)], 1)
-    face = (hit.abs() / q[:, 3:6]).argmax(1)
-    nl = torch.zeros_like(hit).scatter_(1, face[:, None], torch.sign(hit.gather(1, face[:, None])))
-    corner = hit + q[:, 3:6]
-    u = torch.where(face == 0, corner[:, 1], corner[:, 0])
-    v = torch.where(face == 2, corner[:, 1], corner[:, 2])
-    return _to_world(q, nl[:, 0], nl[:, 1], nl[:, 2]), torch.stack((u, v), 1)
+    hit = [lp[i] + t * ld[i] for i in range(3)]
+    # the face hit is the axis where |hit| / half extent is largest (1 on the surface)
+    ax, ay, az = (hit[i].abs() / q[3 + i] for i in range(3))
+    on_x = (ax >= ay) & (ax >= az)
+    on_z = ~on_x & (az >= ay)
+    on_y = ~(on_x | on_z)
+    nx, ny, nz = (torch.where(on, torch.sign(h), 0.0) for on, h in zip((on_x, on_y, on_z), hit))
+    cx, cy, cz = (hit[i] + q[3 + i] for i in range(3))  # from the box's corner
+    u = torch.where(on_x, cy, cx)
+    v = torch.where(on_z, cy, cz)
+    return _to_world(q, nx, ny, nz), torch.stack((u, v))
 
 
 def _hit_ellipsoid(o, d, q):  # q: cx, cy, cz, 1/rx, 1/ry, 1/rz, cos, sin
     lp, ld = _to_part_frame(o, d, q)
-    sp = [lp[i] * q[:, 3 + i] for i in range(3)]
-    sd = [ld[i] * q[:, 3 + i] for i in range(3)]
+    sp = [lp[i] * q[3 + i] for i in range(3)]
+    sd = [ld[i] * q[3 + i] for i in range(3)]
     a = sd[0] * sd[0] + sd[1] * sd[1] + sd[2] * sd[2]
     b = sp[0] * sd[0] + sp[1] * sd[1] + sp[2] * sd[2]
     c = sp[0] * sp[0] + sp[1] * sp[1] + sp[2] * sp[2] - 1
@@ -1231,26 +1249,30 @@ def _hit_ellipsoid(o, d, q):  # q: cx, cy, cz, 1/rx, 1/ry, 1/rz, cos, sin
 def _surface_ellipsoid(o, d, t, q):
     lp, ld = _to_part_frame(o, d, q)
     hit = [lp[i] + t * ld[i] for i in range(3)]
-    ir2 = q[:, 3:6] * q[:, 3:6]
-    normal = _to_world(q, hit[0] * ir2[:, 0], hit[1] * ir2[:, 1], hit[2] * ir2[:, 2])
-    u = torch.atan2(hit[1], hit[0]) * (q[:, 3] * q[:, 4]).rsqrt()
-    return normal, torch.stack((u, hit[2] + 1.0 / q[:, 5]), 1)
+    normal = _to_world(q, hit[0] * q[3] * q[3], hit[1] * q[4] * q[4], hit[2] * q[5] * q[5])
+    u = torch.atan2(hit[1], hit[0]) * (q[3] * q[4]).rsqrt()
+    return normal, torch.stack((u, hit[2] + 1.0 / q[5]))
 
 
-def _hit_capsule(o, d, q):  # q: ax, ay, az, unit axis (3), length, radius
-    oa = o - q[:, 0:3]
-    w, length, r = q[:, 3:6], q[:, 6], q[:, 7]
-    dw, ow = (d * w).sum(1), (oa * w).sum(1)
-    dp, op = d - dw[:, None] * w, oa - ow[:, None] * w  # parts perpendicular to the axis
-    A, B = (dp * dp).sum(1), (op * dp).sum(1)
-    C = (op * op).sum(1) - r * r
+def _hit_capsule(o, d, q):  # q: ax, ay, az, unit axis wx, wy, wz, length, radius
+    ox, oy, oz = o[0] - q[0], o[1] - q[1], o[2] - q[2]
+    wx, wy, wz, length, r = q[3], q[4], q[5], q[6], q[7]
+    dw = d[0] * wx + d[1] * wy + d[2] * wz
+    ow = ox * wx + oy * wy + oz * wz
+    # components perpendicular to the axis
+    dpx, dpy, dpz = d[0] - dw * wx, d[1] - dw * wy, d[2] - dw * wz
+    opx, opy, opz = ox - ow * wx, oy - ow * wy, oz - ow * wz
+    A = dpx * dpx + dpy * dpy + dpz * dpz
+    B = opx * dpx + opy * dpy + opz * dpz
+    r2 = r * r
+    C = opx * opx + opy * opy + opz * opz - r2
     disc = B * B - A * C
     tb = (-B - disc.clamp_min(0).sqrt()) / A.clamp_min(1e-12)
     y = ow + tb * dw
     t = torch.where((disc >= 0) & (A > 1e-10) & (tb > 0) & (y >= 0) & (y <= length), tb, _INF)
-    b1 = (d * oa).sum(1)
-    oo = (oa * oa).sum(1)
-    for bb, cc in ((b1, oo - r * r), (b1 - length * dw, oo - 2 * length * ow + length * length - r * r)):
+    b1 = d[0] * ox + d[1] * oy + d[2] * oz
+    oo = ox * ox + oy * oy + oz * oz
+    for bb, cc in ((b1, oo - r2), (b1 - length * dw, oo - 2 * length * ow + length * length - r2)):
         h = bb * bb - cc
         ts = -bb - h.clamp_min(0).sqrt()
         t = torch.minimum(t, torch.where((h >= 0) & (ts > 0), ts, _INF))
@@ -1258,21 +1280,21 @@ def _hit_capsule(o, d, q):  # q: ax, ay, az, unit axis (3), length, radius
 
 
 def _surface_capsule(o, d, t, q):
-    rel = o - q[:, 0:3] + t[:, None] * d
-    w = q[:, 3:6]
-    y = (rel * w).sum(1).clamp(min=torch.zeros_like(t), max=q[:, 6])
-    n = rel - y[:, None] * w
-    n = n / torch.linalg.vector_norm(n, dim=1, keepdim=True).clamp_min(1e-9)
-    return n, torch.stack((torch.atan2(n[:, 1], n[:, 0]) * q[:, 7], y), 1)
+    rel = torch.stack((o[0] - q[0] + t * d[0], o[1] - q[1] + t * d[1], o[2] - q[2] + t * d[2]))
+    w = q[3:6]
+    y = torch.minimum((rel * w).sum(0).clamp_min(0), q[6])
+    n = rel - y * w
+    n = n * torch.rsqrt((n * n).sum(0).clamp_min(1e-18))
+    return n, torch.stack((torch.atan2(n[1], n[0]) * q[7], y))
 
 
 def _hit_cylinder(o, d, q):  # q: cx, cy, r, z0, z1
-    px, py = o[0] - q[:, 0], o[1] - q[:, 1]
-    dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
-    r, z0, z1 = q[:, 2], q[:, 3], q[:, 4]
+    px, py = o[0] - q[0], o[1] - q[1]
+    dx, dy, dz = d[0], d[1], d[2]
+    r2, z0, z1 = q[2] * q[2], q[3], q[4]
     A = dx * dx + dy * dy
     B = px * dx + py * dy
-    C = px * px + py * py - r * r
+    C = px * px + py * py - r2
     disc = B * B - A * C
     ts = (-B - disc.clamp_min(0).sqrt()) / A.clamp_min(1e-12)
     zs = o[2] + ts * dz
@@ -1280,24 +1302,24 @@ def _hit_cylinder(o, d, q):  # q: cx, cy, r, z0, z1
     for zc in (z0, z1):
         tc = (zc - o[2]) / dz
         hx, hy = px + tc * dx, py + tc * dy
-        t = torch.minimum(t, torch.where((tc > 0) & (hx * hx + hy * hy <= r * r), tc, _INF))
+        t = torch.minimum(t, torch.where((tc > 0) & (hx * hx + hy * hy <= r2), tc, _INF))
     return t
 
 
 def _surface_cylinder(o, d, t, q):
-    hx, hy = o[0] - q[:, 0] + t * d[:, 0], o[1] - q[:, 1] + t * d[:, 1]
-    hz = o[2] + t * d[:, 2]
-    r, z0, z1 = q[:, 2], q[:, 3], q[:, 4]
+    hx, hy = o[0] - q[0] + t * d[0], o[1] - q[1] + t * d[1]
+    hz = o[2] + t * d[2]
+    r, z0, z1 = q[2], q[3], q[4]
     radial = torch.sqrt(hx * hx + hy * hy)
     top, bottom = hz >= z1 - 1e-4, hz <= z0 + 1e-4
     cap = (top | bottom) & (radial < r * 0.999)
+    inv = 1.0 / radial.clamp_min(1e-9)
     zero = torch.zeros_like(hx)
-    side = torch.stack((hx, hy, zero), 1) / radial.clamp_min(1e-9)[:, None]
-    capn = torch.stack((zero, zero, torch.where(top, 1.0, -1.0)), 1)
-    normal = torch.where(cap[:, None], capn, side)
+    normal = torch.stack((torch.where(cap, zero, hx * inv), torch.where(cap, zero, hy * inv),
+                          torch.where(cap, torch.where(top, 1.0, -1.0), zero)))
     u = torch.where(cap, hx, torch.atan2(hy, hx) * r)
     v = torch.where(cap, hy, hz - z0)
-    return normal, torch.stack((u, v), 1)
+    return normal, torch.stack((u, v))
 
 
 _HIT = {"box": _hit_box, "ellipsoid": _hit_ellipsoid, "capsule": _hit_capsule, "cylinder": _hit_cylinder}
@@ -1305,31 +1327,31 @@ _SURFACE = {"box": _surface_box, "ellipsoid": _surface_ellipsoid, "capsule": _su
 
 
 def _pack(kind: str, params: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Kernel parameters ``(n, k)``, bounding sphere centres ``(n, 3)`` and radii ``(n,)``."""
+    """Kernel parameters ``(k, n)``, bounding sphere centres ``(n, 3)`` and radii ``(n,)``."""
     p = params
     if kind in ("box", "ellipsoid"):
         size = p[:, 3:6] if kind == "box" else 1.0 / p[:, 3:6]
         q = np.concatenate((p[:, 0:3], size, np.cos(p[:, 6:7]), np.sin(p[:, 6:7])), 1)
         radius = np.linalg.norm(p[:, 3:6], axis=1) if kind == "box" else p[:, 3:6].max(1)
-        return q, p[:, 0:3], radius
+        return q.T, p[:, 0:3], radius
     if kind == "capsule":
         axis = p[:, 3:6] - p[:, 0:3]
         length = np.linalg.norm(axis, axis=1)
         unit = np.where(length[:, None] > 1e-9, axis / np.maximum(length, 1e-9)[:, None], [0.0, 0.0, 1.0])
         q = np.concatenate((p[:, 0:3], unit, length[:, None], p[:, 6:7]), 1)
-        return q, (p[:, 0:3] + p[:, 3:6]) / 2, length / 2 + p[:, 6]
+        return q.T, (p[:, 0:3] + p[:, 3:6]) / 2, length / 2 + p[:, 6]
     centre = np.stack((p[:, 0], p[:, 1], (p[:, 3] + p[:, 4]) / 2), 1)
-    return p, centre, np.hypot(p[:, 2], (p[:, 4] - p[:, 3]) / 2)
+    return p.T, centre, np.hypot(p[:, 2], (p[:, 4] - p[:, 3]) / 2)
 
 
 # ---------------------------------------------------------------------------- patterns
+_HASH_TABLE = torch.rand(1 << 16, generator=torch.Generator().manual_seed(0))  # fixed pseudo-random values
+
+
 def _hash01(a: Tensor, b: Tensor, salt: Tensor) -> Tensor:
-    """Deterministic pseudo-random values in [0, 1) for integer cells (a, b) and a salt."""
-    h = (a * 73856093) ^ (b * 19349663) ^ (salt * 83492791)
-    h = h & 0xFFFFFFF
-    h = ((h ^ (h >> 11)) * 1103515245) & 0xFFFFFFF
-    h = h ^ (h >> 15)
-    return (h & 0xFFFF).to(torch.float32) / 65536.0
+    """Deterministic pseudo-random values in [0, 1) for int32 cells (a, b) and a salt (a table lookup)."""
+    table = _HASH_TABLE.to(a.device)
+    return table.index_select(0, (a * 1237 + b * 7919 + salt * 2713) & 0xFFFF)
 
 
 def _pattern(name: str, u: Tensor, v: Tensor, salt: Tensor) -> tuple[Tensor, Tensor | None]:
@@ -1341,26 +1363,32 @@ def _pattern(name: str, u: Tensor, v: Tensor, salt: Tensor) -> tuple[Tensor, Ten
         return torch.remainder(fu + fv, 2.0), None
     if name == "tiles":
         grout = ((u - fu) < 0.035) | ((v - fv) < 0.035)
-        return grout.to(u.dtype), 0.9 + 0.2 * _hash01(fu.long(), fv.long(), salt)
+        return grout.to(u.dtype), 0.9 + 0.2 * _hash01(fu.int(), fv.int(), salt)
     if name == "planks":
-        row = fv.long()
+        row = fv.int()
         along = u * 0.25 + 7.0 * _hash01(row, torch.zeros_like(row), salt)
         seam = ((v - fv) < 0.05) | ((along - torch.floor(along)) < 0.012)
         grain = 0.5 + 0.5 * torch.sin(u * 5.0 + 2.0 * torch.sin(v * 9.0 + fv))
-        bright = 0.85 + 0.3 * _hash01(row, torch.floor(along).long(), salt + 1)
+        bright = 0.85 + 0.3 * _hash01(row, torch.floor(along).int(), salt + 1)
         return torch.where(seam, 1.0, 0.35 * grain), bright
     if name == "speckle":
-        return _hash01(fu.long(), fv.long(), salt), None
+        return _hash01(fu.int(), fv.int(), salt), None
     if name == "mosaic":
-        cu, cv = fu.long(), fv.long()
+        cu, cv = fu.int(), fv.int()
         return (_hash01(cu, cv, salt) > 0.55).to(u.dtype), 0.7 + 0.6 * _hash01(cu, cv, salt + 7)
     if name == "skirting":
         return (v < 1.0).to(u.dtype), None
     raise KeyError(name)
 
 
-def _srgb_to_linear(c) -> np.ndarray:
-    return np.asarray(c, dtype=np.float64) ** 2.2
+def _linear(c) -> list[float]:
+    """Display colour to linear light; the renderer encodes with gamma 2 (``sqrt``)."""
+    return [float(x) ** 2 for x in c]
+
+
+def _nonzero(mask: Tensor) -> Tensor:
+    """Indices ``(K,)`` of the true entries of a 1-D bool tensor."""
+    return mask.nonzero().squeeze(1)
 
 
 # ---------------------------------------------------------------------------- renderer
@@ -1373,8 +1401,9 @@ class SceneRenderer:
         config: sampling ranges and sensor settings; ``config.size`` must equal the
             camera's ``image_size``.
 
-    Rays, the field of view and the culling tiles are computed once here, on the
-    camera's device, in float32.
+    The imaged pixels' rays (float32), the field of view and the culling tiles are
+    computed once here, on the camera's device; internally, pixels are numbered in the
+    order of the imaged pixels (F of them), with F as a sentinel.
     """
 
     def __init__(self, camera: UnifiedCamera, config: RenderConfig = RenderConfig()) -> None:
@@ -1392,35 +1421,42 @@ class SceneRenderer:
         self._device = dev
         W, H = camera.image_size
         self._shape = (H, W)
-        self._hw = H * W
-        rays64, _ = camera.pixel_rays()
-        rays64 = torch.cat((rays64.reshape(-1, 3), rays64.new_tensor([[0.0, 0.0, 1.0]])))  # sentinel row HW
-        self._rays = rays64.to(torch.float32)
-        self._origin = camera.center.to(torch.float32)
+        self._hw = hw = H * W
         self._viewpoint = camera.center.detach().cpu().double().numpy()
-        fov = torch.cat((imaged.reshape(-1), imaged.new_zeros(1)))
-        self._fov_idx = fov.nonzero().squeeze(1)
-        self._body_idx = body.reshape(-1).nonzero().squeeze(1)
-        self._outer = (~(imaged | body)).cpu().numpy()
-        d = self._rays[self._fov_idx]
-        self._fov_neg = d < 0
-        self._fov_inv = 1.0 / torch.where(d == 0, torch.full_like(d, 1e-30), d)
-        # culling tiles: pixel indices (T, TILE²) (HW where not imaged), cone axis and angular radius
+        self._o = tuple(float(x) for x in self._viewpoint)
+        rays64 = camera.pixel_rays()[0].reshape(-1, 3)
+        flat = imaged.reshape(-1)
+        self._fov_idx = _nonzero(flat)  # (F,) pixel of each imaged position
+        F = self._n = len(self._fov_idx)
+        self._body_idx = _nonzero(body.reshape(-1))
+        self._outer_cpu = _nonzero(~(flat | body.reshape(-1))).cpu()
+        fov_rays = torch.cat((rays64.index_select(0, self._fov_idx), rays64.new_tensor([[0.0, 0.0, 1.0]])))
+        self._d = fov_rays.T.to(torch.float32).contiguous()  # (3, F + 1), sentinel ray at F
+        d = self._d[:, :F]
+        self._neg = d < 0
+        self._inv = 1.0 / torch.where(d == 0, torch.full_like(d, 1e-30), d)
+        # the room surface (ROOM_SURFACES) each ray reaches if it ends on an x, y or z wall
+        self._surf_code = self._neg.long() + torch.tensor([[0], [2], [4]], device=dev)
+        # culling tiles: imaged positions (T, TILE²) (F where none), cone axes and angular radii
+        position = torch.full((hw + 1,), F, dtype=torch.long, device=dev)
+        position[self._fov_idx] = torch.arange(F, device=dev)
         ty, tx = -(-H // _TILE), -(-W // _TILE)
         r = torch.arange(ty, device=dev)[:, None, None, None] * _TILE + torch.arange(_TILE, device=dev)[None, None, :, None]
         c = torch.arange(tx, device=dev)[None, :, None, None] * _TILE + torch.arange(_TILE, device=dev)[None, None, None, :]
-        idx = torch.where((r < H) & (c < W), r * W + c, self._hw).reshape(-1, _TILE * _TILE)
-        idx = torch.where(fov[idx], idx, self._hw)
-        idx = idx[(idx < self._hw).any(1)]
-        tile_rays = rays64[idx] * (idx < self._hw)[..., None]
+        idx = position[torch.where((r < H) & (c < W), r * W + c, hw).reshape(-1, _TILE * _TILE)]
+        idx = idx[(idx < F).any(1)]
+        inside = idx < F
+        tile_rays = fov_rays[idx] * inside[..., None]
         axis = tile_rays.sum(1)
         axis = axis / torch.linalg.vector_norm(axis, dim=1, keepdim=True)
-        cos = torch.where(idx < self._hw, (tile_rays * axis[:, None]).sum(-1), torch.ones_like(idx, dtype=rays64.dtype))
+        cos = torch.where(inside, (tile_rays * axis[:, None]).sum(-1), torch.ones_like(idx, dtype=fov_rays.dtype))
         radius = torch.arccos(cos.amin(1).clamp(-1, 1)) + 1e-4
         self._tile_idx = idx
-        self._tile_axis = axis.to(torch.float32)
+        self._tile_count = inside.sum(1)
+        self._tile_axis = axis.T.to(torch.float32).contiguous()  # (3, T)
         self._tile_cos = torch.cos(radius).to(torch.float32)
         self._tile_sin = torch.sin(radius).to(torch.float32)
+        self._noise_bank: Tensor | None = None
 
     # ------------------------------------------------------------------ sampling
     def sample_scene(self, seed: int) -> Scene:
@@ -1468,192 +1504,214 @@ class SceneRenderer:
         if not isinstance(scene, Scene):
             raise TypeError(f"scene must be a Scene, got {type(scene).__name__}")
         room = scene.room
-        cx, cy, cz = (float(x) for x in self._viewpoint)
-        if not (room.contains(cx, cy) and 0 < cz < room.height):
+        ox, oy, oz = self._o
+        if not (room.contains(ox, oy) and 0 < oz < room.height):
             raise ValueError(f"the camera viewpoint {self._viewpoint.tolist()} is outside the scene's room")
-        dev, hw = self._device, self._hw
-        o = self._origin
-        f32 = torch.float32
+        dev, F, long = self._device, self._n, torch.long
 
-        # room: every imaged pixel
-        t_room, axis = self._hit_room(room)
-        depth = torch.full((hw + 1,), _INF, dtype=f32, device=dev)
-        depth[self._fov_idx] = t_room
-
-        # primitives, people's last; materials: 6 room surfaces first
+        # primitives (people's last) and materials (the 6 room surfaces first)
         body_parts = [person_parts(p) for p in scene.people]
         parts = list(scene.parts) + [q for pp in body_parts for q in pp]
-        owner = [-1] * len(scene.parts) + [k for k, pp in enumerate(body_parts) for _ in pp]
+        owners = [-1] * len(scene.parts) + [k for k, pp in enumerate(body_parts) for _ in pp]
         materials: dict[Material, int] = {}
-        for m in (*room.walls, room.ceiling, room.floor):
-            materials.setdefault(m, len(materials))
-        room_mats = torch.tensor([materials[m] for m in (*room.walls, room.ceiling, room.floor)], device=dev)
+        room_mats = [materials.setdefault(m, len(materials)) for m in (*room.walls, room.ceiling, room.floor)]
         part_mat = [materials.setdefault(p.material, len(materials)) for p in parts]
 
-        kinds, gid_of, cand = {}, [], []
-        offset = 0
+        # the room, everywhere: distance, surface id (ROOM_SURFACES), normal, pattern coordinates,
+        # material; the normals live in rows 0-2 of the shading features (see _shade)
+        features = torch.empty((9, F), dtype=torch.float32, device=dev)
+        normal = features[0:3]
+        depth, surf, uv = self._room(room, normal)
+        mat = torch.tensor(room_mats, dtype=long, device=dev).index_select(0, surf)
+        depth = torch.cat((depth, depth.new_full((1,), _INF)))  # (F + 1,)
+
+        # candidate (primitive, position) pairs from one cull over all parts, sorted by kind;
+        # a primitive's global id is its rank in `order`
+        order, packed = [], []
         for kind in PART_KINDS:
             index = [i for i, p in enumerate(parts) if p.kind == kind]
-            if not index:
-                continue
-            q, centre, radius = _pack(kind, np.array([parts[i].params for i in index], dtype=np.float64))
-            qt = torch.as_tensor(q, dtype=f32, device=dev)
-            kinds[kind] = (qt, offset)
-            gid_of += index
-            prim, pix = self._cull(torch.as_tensor(centre, dtype=f32, device=dev), torch.as_tensor(radius, dtype=f32, device=dev))
-            if prim.numel():
-                t = _HIT[kind](o, self._rays[pix], qt[prim])
-                keep = t < depth[pix]
-                cand.append((kind, prim[keep] + offset, pix[keep], t[keep]))
-            offset += len(index)
-        # global id (order of kinds) -> part index, material, owner
-        part_of = torch.tensor(gid_of, dtype=torch.long, device=dev)
-        mat_of = torch.tensor(part_mat, dtype=torch.long, device=dev)[part_of] if gid_of else torch.zeros(0, dtype=torch.long, device=dev)
-        own_of = torch.tensor(owner, dtype=torch.long, device=dev)[part_of] if gid_of else torch.zeros(0, dtype=torch.long, device=dev)
+            if index:
+                packed.append((kind, len(order), *_pack(kind, np.array([parts[i].params for i in index], dtype=np.float64))))
+                order += index
+        cand, kinds = [], {}
+        if order:
+            prim, pos = self._cull(np.concatenate([p[3] for p in packed]), np.concatenate([p[4] for p in packed]))
+            bounds = torch.searchsorted(prim, torch.tensor([p[1] for p in packed] + [len(order)], device=dev)).tolist()
+            for (kind, off, q, _, _), lo, hi in zip(packed, bounds[:-1], bounds[1:]):
+                qt = torch.as_tensor(q, dtype=torch.float32, device=dev)
+                kinds[kind] = (qt, off)
+                if hi > lo:
+                    pk, ps = prim[lo:hi], pos[lo:hi]
+                    t = _HIT[kind](self._o, self._d.index_select(1, ps), qt.index_select(1, pk - off))
+                    keep = _nonzero(t < depth.index_select(0, ps))
+                    cand.append((kind, pk.index_select(0, keep), ps.index_select(0, keep), t.index_select(0, keep)))
+        order_t = torch.tensor(order, dtype=long, device=dev)
+        mat_of = torch.tensor(part_mat, dtype=long, device=dev).index_select(0, order_t) if order else order_t
+        own_of = torch.tensor(owners, dtype=long, device=dev).index_select(0, order_t) if order else order_t
 
-        winner = torch.full((hw + 1,), -1, dtype=torch.long, device=dev)
+        # z-buffer: the nearest hit per position, ties to the larger id
+        winner = torch.full((F + 1,), -1, dtype=long, device=dev)
         n_people = len(scene.people)
-        covered = torch.zeros(n_people, dtype=torch.long, device=dev)
-        surf_pix, surf_n, surf_uv, surf_mat = [], [], [], []
+        covered = torch.zeros(n_people, dtype=long, device=dev)
         if cand:
             gid = torch.cat([c[1] for c in cand])
-            pix = torch.cat([c[2] for c in cand])
+            pos = torch.cat([c[2] for c in cand])
             t = torch.cat([c[3] for c in cand])
-            depth.scatter_reduce_(0, pix, t, "amin")
-            front = t == depth[pix]
-            winner.scatter_reduce_(0, pix[front], gid[front], "amax")
-            win = front & (gid == winner[pix])
-            if n_people:
-                who = own_of[gid]
-                mine = who >= 0
-                cover = torch.zeros((n_people, hw + 1), dtype=torch.bool, device=dev)
-                cover[who[mine], pix[mine]] = True
-                covered = cover.sum(1)
+            depth.scatter_reduce_(0, pos, t, "amin")
+            front = _nonzero(t == depth.index_select(0, pos))
+            winner.scatter_reduce_(0, pos.index_select(0, front), gid.index_select(0, front), "amax")
+            win = torch.zeros_like(t, dtype=torch.bool).index_fill_(0, front, True)
+            win &= gid == winner.index_select(0, pos)
+            if n_people:  # positions each person covers with no other object
+                who = own_of.index_select(0, gid)
+                mine = _nonzero(who >= 0)
+                cover = torch.zeros(n_people * (F + 1), dtype=torch.bool, device=dev)
+                cover.index_fill_(0, who.index_select(0, mine) * (F + 1) + pos.index_select(0, mine), True)
+                covered = cover.view(n_people, F + 1).sum(1)
             start = 0
             for kind, g, _, _ in cand:
                 stop = start + len(g)
-                w = win[start:stop]
-                if bool(w.any()):
-                    gw, pw, tw = gid[start:stop][w], pix[start:stop][w], t[start:stop][w]
+                w = _nonzero(win[start:stop])
+                if len(w):
+                    gw, pw, tw = g.index_select(0, w), pos[start:stop].index_select(0, w), t[start:stop].index_select(0, w)
                     qt, off = kinds[kind]
-                    n, uv = _SURFACE[kind](o, self._rays[pw], tw, qt[gw - off])
-                    surf_pix.append(pw)
-                    surf_n.append(n)
-                    surf_uv.append(uv)
-                    surf_mat.append(mat_of[gw])
+                    n, c = _SURFACE[kind](self._o, self._d.index_select(1, pw), tw, qt.index_select(1, gw - off))
+                    normal.index_copy_(1, pw, n)
+                    uv.index_copy_(1, pw, c)
+                    mat.index_copy_(0, pw, mat_of.index_select(0, gw))
                 start = stop
-        # room pixels not covered by a primitive
-        room_sel = winner[self._fov_idx] < 0
-        rpix = self._fov_idx[room_sel]
-        n, uv, surf = self._surface_room(rpix, depth[rpix], axis[room_sel])
-        surf_pix.append(rpix)
-        surf_n.append(n)
-        surf_uv.append(uv)
-        surf_mat.append(room_mats[surf])
-        floor_pix = rpix[surf == 5]
-
-        spix = torch.cat(surf_pix)
-        colour = self._shade(scene, materials, spix, depth[spix], torch.cat(surf_n), torch.cat(surf_uv), torch.cat(surf_mat),
-                             floor_pix, parts)
+        seen = winner[:F]
+        floor = _nonzero((surf == 5) & (seen < 0))
+        colour = self._shade(scene, list(materials), depth[:F], features, uv, mat, floor, parts)
+        image = self._finish(scene, colour)
 
         # ground truth
-        visible = torch.zeros(n_people, dtype=torch.long, device=dev)
-        if n_people and gid_of:
-            seen = winner[self._fov_idx]
-            who = own_of[seen[seen >= 0]]
-            visible = torch.bincount(who[who >= 0], minlength=n_people)
+        visible = torch.zeros(n_people, dtype=long, device=dev)
+        if n_people and order:
+            who = own_of.index_select(0, seen.index_select(0, _nonzero(seen >= 0)))
+            visible = torch.bincount(who.index_select(0, _nonzero(who >= 0)), minlength=n_people)
         people = []
         for k, (spec, pp) in enumerate(zip(scene.people, body_parts)):
-            box = person_box(pp, self._viewpoint, self.config.box_margin)
             total = int(covered[k])
             people.append(PersonTruth(
-                box=box, foot=(spec.foot[0], spec.foot[1], 0.0), visible=float(visible[k]) / total if total else 0.0,
-                height=spec.height, pose=spec.pose, heading=spec.heading,
+                box=person_box(pp, self._viewpoint, self.config.box_margin), foot=(spec.foot[0], spec.foot[1], 0.0),
+                visible=float(visible[k]) / total if total else 0.0, height=spec.height, pose=spec.pose, heading=spec.heading,
             ))
-        image = self._finish(scene, spix, colour)
         ids = dep = None
         if return_ids:
-            lookup = torch.cat((own_of, torch.tensor([-1], dtype=torch.long, device=dev)))
-            ids = lookup[winner[:hw]].reshape(self._shape)  # winner -1 indexes the trailing -1
-            dep = depth[:hw].reshape(self._shape).clone()
+            lookup = torch.cat((torch.tensor([-1], dtype=long, device=dev), own_of))  # shifted: winner -1 -> -1
+            ids = torch.full((self._hw,), -1, dtype=long, device=dev)
+            ids.index_copy_(0, self._fov_idx, lookup.index_select(0, seen + 1))
+            dep = torch.full((self._hw,), _INF, dtype=torch.float32, device=dev).index_copy_(0, self._fov_idx, depth[:F])
+            ids, dep = ids.reshape(self._shape), dep.reshape(self._shape)
         return RenderedScene(image=image, people=people, room_style=scene.room_style, seed=scene.seed, person_ids=ids, depth=dep)
 
     # ------------------------------------------------------------------ internals
-    def _cull(self, centre: Tensor, radius: Tensor) -> tuple[Tensor, Tensor]:
-        """(primitive, pixel) index pairs whose tile cone meets the primitive's bounding cone."""
-        v = centre - self._origin
-        dist = torch.linalg.vector_norm(v, dim=1).clamp_min(1e-6)
-        axis = v / dist[:, None]
-        sin_a = (radius / dist).clamp(max=1.0)
-        cos_a = (1 - sin_a * sin_a).clamp_min(0).sqrt()
+    def _cull(self, centre: np.ndarray, radius: np.ndarray) -> tuple[Tensor, Tensor]:
+        """(primitive, position) pairs whose tile cone meets the cone of the primitive's bounding sphere."""
+        v = centre - self._viewpoint
+        dist = np.maximum(np.linalg.norm(v, axis=1), 1e-6)
+        f32 = dict(dtype=torch.float32, device=self._device)
+        axis = torch.as_tensor(v / dist[:, None], **f32)
+        sin_a = np.minimum(radius / dist, 1.0)
+        cos_a = torch.as_tensor(np.sqrt(1 - sin_a * sin_a), **f32)
+        sin_a = torch.as_tensor(sin_a, **f32)
         # the angle between the cone axes must not exceed the sum of the half angles
-        threshold = cos_a[:, None] * self._tile_cos[None] - sin_a[:, None] * self._tile_sin[None]
-        hit = (axis @ self._tile_axis.T >= threshold - 1e-5) | (radius >= dist)[:, None]
+        threshold = torch.outer(cos_a, self._tile_cos) - torch.outer(sin_a, self._tile_sin) - 1e-5
+        hit = axis @ self._tile_axis >= threshold
+        hit |= torch.as_tensor(radius >= dist, device=self._device)[:, None]
         prim, tile = hit.nonzero(as_tuple=True)
-        pix = self._tile_idx[tile]
-        keep = pix < self._hw
-        prim = prim[:, None].expand_as(pix)[keep]
-        return prim, pix[keep]
+        pos = self._tile_idx.index_select(0, tile).view(-1)
+        pos = pos.index_select(0, _nonzero(pos < self._n))  # row by row, so each tile's positions stay together
+        return prim.repeat_interleave(self._tile_count.index_select(0, tile)), pos
 
-    def _hit_room(self, room: Room) -> tuple[Tensor, Tensor]:
-        """Distance (F,) to the room's inside for each imaged pixel, and the axis hit (0 x, 1 y, 2 z)."""
-        o = self._origin
-        neg, inv = self._fov_neg, self._fov_inv
-        tx = torch.where(neg[:, 0], room.x_min - o[0], room.x_max - o[0]) * inv[:, 0]
-        ty = torch.where(neg[:, 1], room.y_min - o[1], room.y_max - o[1]) * inv[:, 1]
-        tz = torch.where(neg[:, 2], -o[2], room.height - o[2]) * inv[:, 2]
-        t, axis = torch.stack((tx, ty, tz), 1).min(1)
-        return t, axis
+    def _room(self, room: Room, normal: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Room hits at every imaged position: distance (F,), surface id (F,), uv (2, F); normals into ``normal`` (3, F)."""
+        ox, oy, oz = self._o
+        neg, inv, d = self._neg, self._inv, self._d[:, : self._n]
+        tx = torch.where(neg[0], room.x_min - ox, room.x_max - ox).mul_(inv[0])
+        ty = torch.where(neg[1], room.y_min - oy, room.y_max - oy).mul_(inv[1])
+        tz = torch.where(neg[2], -oz, room.height - oz).mul_(inv[2])
+        t = torch.minimum(torch.minimum(tx, ty), tz)
+        on_x, on_z = tx == t, (tz == t) & (tx != t)
+        surf = torch.where(on_x, self._surf_code[0], torch.where(on_z, self._surf_code[2], self._surf_code[1]))
+        normals = torch.tensor([[-1, 1, 0, 0, 0, 0], [0, 0, -1, 1, 0, 0], [0, 0, 0, 0, -1, 1]], dtype=torch.float32, device=d.device)
+        hx, hy, hz = ox + t * d[0], oy + t * d[1], oz + t * d[2]
+        uv = torch.stack((torch.where(on_x, hy, hx), torch.where(on_z, hy, hz)))
+        torch.index_select(normals, 1, surf, out=normal)
+        return t, surf, uv
 
-    def _surface_room(self, pix: Tensor, t: Tensor, axis: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        d = self._rays[pix]
-        hit = self._origin + t[:, None] * d
-        neg = d.gather(1, axis[:, None]).squeeze(1) < 0
-        surf = 2 * axis + neg.long()
-        normals = torch.tensor([[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1]], dtype=torch.float32, device=d.device)
-        u = torch.where(axis == 0, hit[:, 1], hit[:, 0])
-        v = torch.where(axis == 2, hit[:, 1], hit[:, 2])
-        return normals[surf], torch.stack((u, v), 1), surf
+    def _shade(self, scene: Scene, mats: list[Material], t, features, uv, mat, floor, parts) -> Tensor:
+        """Linear shading, exposure and gamma-2 encoding: colours (3, F) in [0, 255].
 
-    def _shade(self, scene: Scene, materials: dict, pix, t, normal, uv, mat, floor_pix, parts) -> Tensor:
-        """Linear shading, exposure and sRGB encoding: colours (N, 3) in [0, 1]."""
-        dev, f32 = self._device, torch.float32
-        mats = list(materials)
-        c1 = torch.as_tensor(np.array([_srgb_to_linear(m.color) for m in mats]), dtype=f32, device=dev)
-        c2 = torch.as_tensor(np.array([_srgb_to_linear(m.color2 if m.color2 is not None else m.color) for m in mats]), dtype=f32, device=dev)
-        pattern = torch.tensor([PATTERNS.index(m.pattern) for m in mats], device=dev)[mat]
-        scale = torch.tensor([m.scale for m in mats], dtype=f32, device=dev)[mat]
-        emission = torch.tensor([m.emission for m in mats], dtype=f32, device=dev)[mat]
-        u, v = uv[:, 0] / scale, uv[:, 1] / scale
-        mix = torch.zeros_like(u)
-        bright = torch.ones_like(u)
+        ``features`` (9, F) holds the normals in rows 0-2; the other rows are filled here.
+        """
+        dev, F = self._device, self._n
+        table = torch.tensor(
+            [[*_linear(m.color), *_linear(m.color2 if m.color2 is not None else m.color), 1 / m.scale, m.emission] for m in mats],
+            dtype=torch.float32, device=dev,
+        ).T
+        rows = table.index_select(1, mat)  # (8, F): colour 1, colour 2, 1 / scale, emission
+        pattern = torch.tensor([PATTERNS.index(m.pattern) for m in mats], dtype=torch.uint8, device=dev).index_select(0, mat)
+        u, v = uv[0] * rows[6], uv[1] * rows[6]
+        salt = mat.int()
+        mix = torch.zeros_like(t)
+        bright = torch.ones_like(t)
         counts = torch.bincount(pattern, minlength=len(PATTERNS)).tolist()
         for k, name in enumerate(PATTERNS):
             if k == 0 or counts[k] == 0:
                 continue
-            sel = (pattern == k).nonzero().squeeze(1)
-            m, b = _pattern(name, u[sel], v[sel], mat[sel])
-            mix[sel] = m
-            if b is not None:
-                bright[sel] = b
-        albedo = torch.lerp(c1[mat], c2[mat], mix[:, None]) * bright[:, None]
+            if counts[k] > F // 4:  # common: evaluate everywhere and merge, cheaper than gathering
+                m, b = _pattern(name, u, v, salt)
+                here = pattern == k
+                mix = torch.where(here, m, mix)
+                if b is not None:
+                    bright = torch.where(here, b, bright)
+            else:
+                sel = _nonzero(pattern == k)
+                m, b = _pattern(name, u.index_select(0, sel), v.index_select(0, sel), salt.index_select(0, sel))
+                mix.index_copy_(0, sel, m)
+                if b is not None:
+                    bright.index_copy_(0, sel, b)
+        albedo = torch.lerp(rows[0:3], rows[3:6], mix).mul_(bright)
 
-        point = self._origin + t[:, None] * self._rays[pix]
-        shade = torch.full_like(t, scene.ambient)
-        for light in scene.lights:
-            to_light = torch.tensor(light.position, dtype=f32, device=dev) - point
-            d2 = (to_light * to_light).sum(1)
-            lambert = (normal * to_light).sum(1).clamp_min(0) * d2.rsqrt()
-            shade += light.intensity * lambert / (1 + d2 * (1 / 6.25))
-        shadow = self._floor_shadows(scene, floor_pix, parts)
+        # Lambertian point lights with a soft inverse-square fall-off I (n · l) / (|l|² + 1)^1.5,
+        # l = L - p, all lights in one matrix product: n · l and |l|² + 1 are linear in the
+        # per-pixel features (n, -n · p, p, |p|² + 1, 1)
+        d = self._d[:, :F]
+        nx, ny, nz = features[0], features[1], features[2]
+        px, py, pz = (torch.mul(d[i], t, out=features[4 + i]).add_(self._o[i]) for i in range(3))
+        torch.mul(nx, px, out=features[3]).addcmul_(ny, py).addcmul_(nz, pz).neg_()
+        torch.mul(px, px, out=features[7]).addcmul_(py, py).addcmul_(pz, pz).add_(1)
+        features[8].fill_(1)
+        L = np.array([light.position for light in scene.lights], dtype=np.float64).reshape(-1, 3)
+        intensity = np.array([light.intensity for light in scene.lights], dtype=np.float64)
+        k = len(L)
+        coef = np.zeros((2 * k, 9))
+        coef[:k, 0:3], coef[:k, 3] = L * intensity[:, None], intensity
+        coef[k:, 4:7], coef[k:, 7], coef[k:, 8] = -2 * L, 1.0, (L * L).sum(1)
+        lin = torch.as_tensor(coef, dtype=torch.float32, device=dev) @ features
+        fall = lin[k:].rsqrt_()
+        shade = lin[:k].clamp_min_(0).mul_(fall).mul_(fall).mul_(fall).sum(0).add_(scene.ambient)
+        shadow = self._floor_shadows(scene, floor, parts)
         if shadow is not None:
-            shade = shade * shadow[pix]
-        tint = torch.tensor(scene.tint, dtype=f32, device=dev)
-        colour = albedo * (shade[:, None] * tint + emission[:, None])
-        return (colour * scene.exposure).clamp_(0, 1).pow_(1 / 2.2)
+            shade *= shadow
+        # exposure, then gamma 2 to [0, 255]: 255 sqrt(x) = sqrt(255² x); + 0.5 rounds when cast to uint8
+        gain = scene.exposure * 255.0**2
+        tint = torch.tensor(scene.tint, dtype=torch.float32, device=dev)[:, None] * gain
+        colour = albedo.mul_(torch.addcmul(rows[7] * gain, shade, tint))
+        colour.clamp_(0, 255.0**2).sqrt_().add_(0.5)
+        if self.config.noise > 0:
+            # sensor noise: a window of a fixed Gaussian field at a per-scene offset, with a per-scene sign
+            if self._noise_bank is None:
+                gen = torch.Generator(device="cpu").manual_seed(0)
+                self._noise_bank = torch.randn((3, F + 4096), generator=gen).to(dev)
+            offset, sign = np.random.default_rng([scene.seed, 1]).integers(0, 4096, 2)
+            colour.add_(self._noise_bank[:, offset : offset + F], alpha=255.0 * self.config.noise * (1 if sign % 2 else -1))
+        return colour
 
-    def _floor_shadows(self, scene: Scene, floor_pix: Tensor, parts: Sequence[Part]) -> Tensor | None:
-        """Soft contact shadows on the floor under people and floor-standing parts: factors (HW+1,)."""
+    def _floor_shadows(self, scene: Scene, floor: Tensor, parts: Sequence[Part]) -> Tensor | None:
+        """Soft contact shadows at floor positions ``floor`` under people and floor-standing parts: factors (F,)."""
         blobs = []  # x, y, rx, ry, yaw, strength
         for p in scene.people:
             blobs.append((p.foot[0], p.foot[1], 0.32 * p.build, 0.22 * p.build, p.heading, 0.45))
@@ -1661,55 +1719,50 @@ class SceneRenderer:
             k, q = part.kind, part.params
             if part.material.emission > 0 or _part_bottom(k, q) > 0.05:
                 continue
-            if k == "box":
+            if k == "box" and min(q[3], q[4]) > 0.03:
                 blobs.append((q[0], q[1], 1.15 * q[3] + 0.05, 1.15 * q[4] + 0.05, q[6], 0.35))
-            elif k == "cylinder":
+            elif k == "cylinder" and q[2] > 0.05:
                 blobs.append((q[0], q[1], 1.3 * q[2] + 0.03, 1.3 * q[2] + 0.03, 0.0, 0.35))
-        if not blobs or floor_pix.numel() == 0:
+        if not blobs or floor.numel() == 0:
             return None
-        dev, f32 = self._device, torch.float32
-        b = torch.tensor(blobs, dtype=f32, device=dev)
-        centre = torch.stack((b[:, 0], b[:, 1], torch.zeros_like(b[:, 0])), 1)
-        prim, pix = self._cull(centre, 2.0 * torch.maximum(b[:, 2], b[:, 3]))
-        is_floor = torch.zeros(self._hw + 1, dtype=torch.bool, device=dev)
-        is_floor[floor_pix] = True
-        keep = is_floor[pix]
-        prim, pix = prim[keep], pix[keep]
-        factor = torch.ones(self._hw + 1, dtype=f32, device=dev)
-        if pix.numel():
-            d = self._rays[pix]
-            t = -self._origin[2] / d[:, 2]
-            x = self._origin[0] + t * d[:, 0] - b[prim, 0]
-            y = self._origin[1] + t * d[:, 1] - b[prim, 1]
-            cs, sn = torch.cos(b[prim, 4]), torch.sin(b[prim, 4])
-            lx, ly = (cs * x + sn * y) / b[prim, 2], (cs * y - sn * x) / b[prim, 3]
-            factor.scatter_reduce_(0, pix, 1 - b[prim, 5] * torch.exp(-(lx * lx + ly * ly)), "prod")
+        dev, F = self._device, self._n
+        b = np.array(blobs, dtype=np.float64)
+        # cut at 1.6 radii, where the factor is within 4 % of 1
+        prim, pos = self._cull(np.stack((b[:, 0], b[:, 1], np.zeros(len(b))), 1), 1.6 * np.maximum(b[:, 2], b[:, 3]))
+        is_floor = torch.zeros(F + 1, dtype=torch.bool, device=dev).index_fill_(0, floor, True)
+        keep = _nonzero(is_floor.index_select(0, pos))
+        prim, pos = prim.index_select(0, keep), pos.index_select(0, keep)
+        factor = torch.ones(F, dtype=torch.float32, device=dev)
+        if pos.numel():
+            q = torch.as_tensor(np.concatenate((b[:, :2], 1 / b[:, 2:4], np.cos(b[:, 4:5]), np.sin(b[:, 4:5]), b[:, 5:6]), 1).T,
+                                dtype=torch.float32, device=dev).index_select(1, prim)
+            d = self._d.index_select(1, pos)
+            t = -self._o[2] / d[2]
+            x = self._o[0] - q[0] + t * d[0]
+            y = self._o[1] - q[1] + t * d[1]
+            lx, ly = (q[4] * x + q[5] * y) * q[2], (q[4] * y - q[5] * x) * q[3]
+            factor.scatter_reduce_(0, pos, 1 - q[6] * torch.exp(-(lx * lx + ly * ly)), "prod")
         return factor
 
-    def _finish(self, scene: Scene, pix: Tensor, colour: Tensor) -> Tensor:
-        """Assemble the sRGB image, apply blur, noise and JPEG: ``(3, H, W)`` uint8."""
+    def _finish(self, scene: Scene, colour: Tensor) -> Tensor:
+        """The image from imaged colours (3, F) in [0, 255], with blur and JPEG: ``(3, H, W)`` uint8."""
         import cv2
 
         cfg = self.config
         H, W = self._shape
-        img = torch.zeros((self._hw + 1, 3), dtype=torch.float32, device=self._device)
-        img[pix] = colour
-        img[self._body_idx] = scene.body_grey
-        out = img[: self._hw].reshape(H, W, 3).cpu().numpy()
+        img = torch.zeros((3, self._hw), dtype=torch.float32, device=self._device)
+        img.index_copy_(1, self._fov_idx, colour).index_fill_(1, self._body_idx, 255.0 * scene.body_grey + 0.5)
+        planes = img.reshape(3, H, W).cpu().numpy()
         if cfg.blur > 0:
-            out = cv2.GaussianBlur(out, (0, 0), cfg.blur)
-        if cfg.noise > 0:
-            noise_rng = np.random.default_rng([scene.seed, 1])
-            out = out + noise_rng.standard_normal(out.shape, dtype=np.float32) * np.float32(cfg.noise)
-        out = np.clip(out * 255.0 + 0.5, 0, 255).astype(np.uint8)
+            planes = np.stack([cv2.GaussianBlur(p, (0, 0), cfg.blur) for p in planes])
+        out = np.clip(planes, 0, 255, out=planes).astype(np.uint8)
         if cfg.jpeg_quality is not None:
-            ok, buf = cv2.imencode(".jpg", out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(cfg.jpeg_quality)])
+            ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(out[::-1].transpose(1, 2, 0)), [cv2.IMWRITE_JPEG_QUALITY, int(cfg.jpeg_quality)])
             if not ok:
                 raise RuntimeError("JPEG encoding failed")
-            out = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1]
-        out = np.ascontiguousarray(out)
-        out[self._outer] = 0
-        return torch.from_numpy(out).permute(2, 0, 1).contiguous().to(self._device)
+            out = np.ascontiguousarray(cv2.imdecode(buf, cv2.IMREAD_COLOR).transpose(2, 0, 1)[::-1])
+        image = torch.from_numpy(out).reshape(3, -1).index_fill_(1, self._outer_cpu, 0)
+        return image.reshape(3, H, W).to(self._device)
 
 
 def _check_seed(seed) -> int:

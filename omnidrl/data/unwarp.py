@@ -219,7 +219,8 @@ class Unwarper:
         """Unwarp one image ``(H, W)`` or ``(H, W, C)`` (C ≤ 4, any OpenCV dtype) with ``cv2.remap``.
 
         Returns the panorama ``(height, width[, C])`` of the same dtype; bilinear
-        interpolation, black where the panorama sees nothing of the image.
+        interpolation on OpenCV's fixed-point maps (1/32 pixel steps), black where the
+        panorama sees nothing of the image.
         """
         import cv2
 

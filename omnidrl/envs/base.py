@@ -80,7 +80,10 @@ class BoxSearchEnv(EnvBase):
             ``"eval"`` walks (image, start) pairs in order (all of them, image-major, or
             those given to :meth:`set_eval_pairs`), cycling when they run out.
         train_start: ``"random"`` (uniform boxes), ``"test"`` (a jittered test start) or
-            ``"mixed"`` (half each).
+            ``"mixed"`` (a quarter random boxes, the rest jittered test starts).
+        positive_start_prob: the chance that a jittered test start is drawn among those
+            holding at least ``positive_start_coverage`` of a person's region (when the
+            image has any), as the classifier's choice does at test time; otherwise any.
         history_length: L, the number of past actions in ``action_history`` (0: none).
         box_features: whether to add ``box_features`` to the observation.
         step_fraction: α, the size of a move relative to the box (0.2).
@@ -109,6 +112,8 @@ class BoxSearchEnv(EnvBase):
         trigger_reward: float = 10.0,
         max_steps: int = 100,
         continue_after_trigger: bool = False,
+        positive_start_prob: float = 0.75,
+        positive_start_coverage: float = 0.3,
         device: torch.device | str = "cpu",
         seed: int | None = None,
     ) -> None:
@@ -142,6 +147,10 @@ class BoxSearchEnv(EnvBase):
         self.trigger_reward = trigger_reward
         self.max_steps = max_steps
         self.continue_after_trigger = continue_after_trigger
+        if not 0 <= positive_start_prob <= 1 or not 0 < positive_start_coverage <= 1:
+            raise ValueError(f"positive_start_prob must be in [0, 1] and positive_start_coverage in (0, 1], got {positive_start_prob}, {positive_start_coverage}")
+        self.positive_start_prob = positive_start_prob
+        self.positive_start_coverage = positive_start_coverage
         self.rng = torch.Generator(device="cpu")
         self.rng.manual_seed(0 if seed is None else seed)
         self._eval_counter = 0
@@ -259,16 +268,27 @@ class BoxSearchEnv(EnvBase):
         starts = self.test_starts().to(self.device)
         if self.mode == "eval":
             return starts[self.start_index[slots]]
-        k = torch.randint(0, starts.shape[0], (n,), generator=self.rng).to(self.device)
-        self.start_index[slots] = k
-        jittered = self.jitter(starts[k])
+        k = starts.shape[0]
+        # a jittered copy of every test start; most training episodes begin at one that holds
+        # part of a person (as the classifier's choice does at test time), the rest anywhere
+        candidates = self.jitter(starts.repeat(n, 1)).reshape(n, k, -1)
+        coverage = self.pairwise_overlap(candidates, slots)[1]  # (n, K, P)
+        usable = self.data_valid[self.image_index[slots]][:, None, :]
+        holds = (torch.where(usable, coverage, torch.zeros_like(coverage)).amax(-1) >= self.positive_start_coverage)
+        weights = torch.where(holds.any(-1, keepdim=True), holds.to(torch.float32), torch.ones_like(holds, dtype=torch.float32))
+        positive = torch.multinomial(weights.cpu(), 1, generator=self.rng).squeeze(-1)
+        anywhere = torch.randint(0, k, (n,), generator=self.rng)
+        pick_positive = torch.rand(n, generator=self.rng) < self.positive_start_prob
+        choice = torch.where(pick_positive, positive, anywhere).to(self.device)
+        self.start_index[slots] = choice
+        chosen = candidates[torch.arange(n, device=self.device), choice]
         if self.train_start == "test":
-            return jittered
+            return chosen
         rand = self.random_boxes(n).to(self.device)
         if self.train_start == "random":
             return rand
-        pick = (torch.rand(n, generator=self.rng) < 0.5).to(self.device)[:, None]
-        return torch.where(pick, jittered, rand)
+        pick = (torch.rand(n, generator=self.rng) < 0.25).to(self.device)[:, None]
+        return torch.where(pick, rand, chosen)
 
     def jitter(self, box: Tensor) -> Tensor:
         """Randomly perturbed copies of start boxes (n, D) (for training)."""

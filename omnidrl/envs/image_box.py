@@ -133,13 +133,17 @@ class ImageBoxEnv(BoxSearchEnv):
         pano = pano.round().clamp(0, 255).to(torch.uint8) if pano.is_floating_point() else pano
         m, p = gt_valid.shape
         ph, pw = pano.shape[-2:]
-        rect = unwarper.box_to_panorama(gt_boxes.to(torch.float64)).to(torch.float32)  # (M, P, 4) u0, v0, u1, v1
+        boxes = gt_boxes.to(torch.float64).clone()
+        boxes[~gt_valid] = torch.tensor([1.0, 0.0, 0.0, 0.5, 1.0], dtype=torch.float64)  # padding, masked below
+        rect = unwarper.box_to_panorama(boxes).to(torch.float32)  # (M, P, 4) u0, v0, u1, v1; u1 may pass W (seam)
         hc, wc = ph // mask_scale, pw // mask_scale
         us = (torch.arange(wc, dtype=torch.float32) + 0.5) * mask_scale
         vs = (torch.arange(hc, dtype=torch.float32) + 0.5) * mask_scale
-        inside_u = (us >= rect[..., 0:1]) & (us <= rect[..., 2:3])
+        in_u = lambda u: (u >= rect[..., 0:1]) & (u <= rect[..., 2:3])  # noqa: E731
+        inside_u = in_u(us) | in_u(us + pw)  # a box across the seam covers both ends
         inside_v = (vs >= rect[..., 1:2]) & (vs <= rect[..., 3:4])
         coverage = (inside_v[..., :, None] & inside_u[..., None, :]).to(torch.float32) * gt_valid[..., None, None]
+        rect[..., 2] = torch.minimum(rect[..., 2], torch.tensor(pw - 0.5))  # the reported rectangle stops at the seam
         rects = torch.stack(((rect[..., 0] + rect[..., 2]) / 2, (rect[..., 1] + rect[..., 3]) / 2, rect[..., 2] - rect[..., 0], rect[..., 3] - rect[..., 1]), -1)
         strips = torch.stack((torch.arange(6) / 6 + 1 / 12, torch.full((6,), 0.5), torch.full((6,), 1 / 6), torch.ones(6)), -1)
         kwargs.setdefault("starts", strips)

@@ -92,7 +92,7 @@ class OmniDetectionEnv(BoxSearchEnv):
         random_w: Sequence[float] = (0.4, 1.6),
         random_h: Sequence[float] = (1.2, 2.4),
         start_rho: float = 1.0,
-        start_size: Sequence[float] = (1.6, 2.2),
+        start_size: Sequence[float] = (1.6, 2.0),
         num_starts: int = 6,
         start_offset: float = 0.0,
         max_angular_width: float = math.radians(150),

@@ -14,25 +14,39 @@ __all__ = ["GreedyIoUPolicy"]
 class GreedyIoUPolicy(TensorDictModuleBase):
     """Take the move with the largest IoU gain; trigger once IoU ≥ τ or when no move gains.
 
+    When no single move gains, it looks two moves ahead and takes the first move of the
+    best pair if that pair gains (a box can need a move that only pays after another,
+    e.g. widening before shifting); when no pair gains either, it triggers.
+
     It reads the ground truth through ``env`` (any :class:`BoxSearchEnv`), so it only
     works on TensorDicts of that env's batch. Writes ``action`` (one-hot, N × 9) and
     ``action_value`` (N × 9): the IoU each move would reach, and the current IoU for the
     trigger (so the trigger's value is the oracle's confidence, as for a Q-network).
 
+    With ``mode="positive"`` it instead picks uniformly among the actions whose reward is
+    positive (the moves that raise the IoU, or the trigger once IoU ≥ τ), falling back to
+    the greedy choice when there is none: Caicedo & Lazebnik's guided exploration.
+
     Args:
         env: the environment whose ground truth the oracle sees.
         min_gain: a move must raise the IoU by more than this to be taken.
+        mode: ``"greedy"`` or ``"positive"``.
+        generator: random source of the ``"positive"`` choices.
     """
 
     in_keys = ["box", "iou"]
     out_keys = ["action", "action_value"]
 
-    def __init__(self, env: BoxSearchEnv, min_gain: float = 1e-4) -> None:
+    def __init__(self, env: BoxSearchEnv, min_gain: float = 1e-4, mode: str = "greedy", generator: torch.Generator | None = None) -> None:
         super().__init__()
         if not isinstance(env, BoxSearchEnv):
             raise TypeError(f"env must be a BoxSearchEnv, got {type(env).__name__}")
+        if mode not in ("greedy", "positive"):
+            raise ValueError(f"mode must be 'greedy' or 'positive', got {mode!r}")
         self.env = env
         self.min_gain = min_gain
+        self.mode = mode
+        self.generator = generator
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -49,8 +63,33 @@ class GreedyIoUPolicy(TensorDictModuleBase):
         gains = torch.where(usable, iou, torch.full_like(iou, -1.0)).amax(-1).clamp_min(0.0)  # (n, 8)
         current = tensordict.get("iou").reshape(n)
         best_gain, best = gains.max(-1)
+        stuck = (best_gain <= current + self.min_gain) & (current < env.iou_threshold)
+        if stuck.any():
+            best, best_gain = self._look_ahead(candidates, slots, stuck, best, best_gain, usable)
         trigger = (current >= env.iou_threshold) | (best_gain <= current + self.min_gain)
         action = torch.where(trigger, torch.full_like(best, TRIGGER), best)
+        if self.mode == "positive":
+            good = torch.cat((gains > current[:, None] + self.min_gain, (current >= env.iou_threshold)[:, None]), dim=-1)
+            weights = torch.where(good.any(-1, keepdim=True), good.float(), torch.nn.functional.one_hot(action, NUM_ACTIONS).float())
+            action = torch.multinomial(weights.cpu(), 1, generator=self.generator).squeeze(-1).to(action.device)
         tensordict.set("action", torch.nn.functional.one_hot(action, NUM_ACTIONS).to(torch.long))
         tensordict.set("action_value", torch.cat((gains, current[:, None]), dim=-1).to(torch.float32))
         return tensordict
+
+    def _look_ahead(self, candidates, slots, stuck, best, best_gain, usable):
+        """For stuck slots, the first move (and IoU) of the best two-move sequence."""
+        env = self.env
+        s = slots[stuck]
+        first = candidates[stuck]  # (m, 8, D)
+        m, d = first.shape[0], first.shape[-1]
+        second = env.apply_action(
+            first[:, :, None, :].expand(m, TRIGGER, TRIGGER, d),
+            torch.arange(TRIGGER, device=first.device).expand(m, TRIGGER, TRIGGER),
+        )
+        iou = env.pairwise_iou(second.reshape(m, TRIGGER * TRIGGER, d), s)  # (m, 64, P)
+        iou = torch.where(usable[stuck], iou, torch.full_like(iou, -1.0)).amax(-1).clamp_min(0.0)
+        pair_gain, pair = iou.max(-1)
+        best, best_gain = best.clone(), best_gain.clone()
+        best[stuck] = torch.div(pair, TRIGGER, rounding_mode="floor")
+        best_gain[stuck] = pair_gain
+        return best, best_gain

@@ -1,6 +1,6 @@
 """Networks and exploration modules."""
 
-from .exploration import BoltzmannExploration
+from .exploration import BoltzmannExploration, GuidedExploration
 from .networks import ClassifierHead, DQNNet, MultiTaskNet
 
-__all__ = ["BoltzmannExploration", "ClassifierHead", "DQNNet", "MultiTaskNet"]
+__all__ = ["BoltzmannExploration", "GuidedExploration", "ClassifierHead", "DQNNet", "MultiTaskNet"]

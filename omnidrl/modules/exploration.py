@@ -7,7 +7,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-__all__ = ["BoltzmannExploration"]
+__all__ = ["BoltzmannExploration", "GuidedExploration"]
 
 
 class BoltzmannExploration(TensorDictModuleBase):
@@ -78,4 +78,62 @@ class BoltzmannExploration(TensorDictModuleBase):
         action = tensordict.get(self.action_key)
         one_hot = torch.nn.functional.one_hot(idx, probs.shape[-1]).to(action.dtype)
         tensordict.set(self.action_key, one_hot)
+        return tensordict
+
+
+class GuidedExploration(TensorDictModuleBase):
+    """With probability p, replace ``action`` by a guide's (e.g. the oracle's positive moves).
+
+    Caicedo & Lazebnik's guided exploration: some exploratory actions are chosen among
+    those known to be good, so that successful searches reach the replay buffer early.
+    p anneals linearly from ``prob_init`` to ``prob_end`` over ``annealing_num_steps``
+    :meth:`step` calls; under deterministic exploration the module does nothing.
+
+    Args:
+        guide: a TensorDict module writing ``action`` (one-hot) for the same batch.
+        prob_init, prob_end, annealing_num_steps: the schedule of p.
+        generator: random source of the coin flips.
+    """
+
+    def __init__(
+        self,
+        guide: TensorDictModuleBase,
+        prob_init: float = 0.5,
+        prob_end: float = 0.0,
+        annealing_num_steps: int = 50_000,
+        *,
+        action_key="action",
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__()
+        if not (0 <= prob_end <= 1 and 0 <= prob_init <= 1):
+            raise ValueError(f"probabilities must be in [0, 1], got {prob_init}, {prob_end}")
+        if annealing_num_steps < 1:
+            raise ValueError(f"annealing_num_steps must be >= 1, got {annealing_num_steps}")
+        self.guide = guide
+        self.in_keys = list(guide.in_keys) + [action_key]
+        self.out_keys = [action_key]
+        self.action_key = action_key
+        self.prob_init, self.prob_end = float(prob_init), float(prob_end)
+        self.annealing_num_steps = int(annealing_num_steps)
+        self.generator = generator
+        self.register_buffer("num_steps", torch.zeros((), dtype=torch.long))
+
+    @property
+    def probability(self) -> float:
+        frac = min(int(self.num_steps) / self.annealing_num_steps, 1.0)
+        return self.prob_init + frac * (self.prob_end - self.prob_init)
+
+    def step(self, frames: int = 1) -> None:
+        self.num_steps += int(frames)
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        p = self.probability
+        if exploration_type() not in (ExplorationType.RANDOM, None) or p <= 0:
+            return tensordict
+        action = tensordict.get(self.action_key)
+        guided = self.guide(tensordict.copy()).get(self.action_key).to(action.dtype)
+        coin = torch.rand(action.shape[:-1], generator=self.generator) < p
+        tensordict.set(self.action_key, torch.where(coin.to(action.device)[..., None], guided, action))
         return tensordict

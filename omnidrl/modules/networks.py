@@ -9,13 +9,16 @@ flattened size is found by a dry run at construction.
 Layers (conv: out channels, kernel, stride; all followed by ReLU):
 
 ========================  =====================================================
-DQN-only                  conv 32-8-4, 64-4-2, 64-3-1, 64-3-1, 64-3-1 → FC 512 → 9
+DQN-only                  conv 32-8-4, 64-4-2, 64-3-1, 32-3-1, 32-3-1 → FC 512 → 9
 multi-task, shared        conv 32-8-4, 64-4-2, 64-3-1
-multi-task, DQN branch    conv 64-3-1, 64-3-1 → FC 512 → 9
-multi-task, classifier    conv 64-3-1, 64-3-1 → FC 256 → 2 (none, pedestrian)
+multi-task, DQN branch    conv 32-3-1, 32-3-1 → FC 512 → 9
+multi-task, classifier    conv 32-3-1, 32-3-1 → FC 256 → 2 (none, pedestrian)
 ========================  =====================================================
 
-The 3×3 layers pad by one, so small crops keep their spatial size through the branch.
+The shared layers are those of Mnih et al.'s DQN (an 84×84 crop leaves them as 7×7×64);
+the branch layers pad by one, so they keep that size, and use 32 channels to keep the
+cost of an update near that of the classic DQN on a CPU. Both agents evaluate the same
+layers on the way to their Q-values, so their comparison is like for like.
 """
 
 from __future__ import annotations
@@ -28,8 +31,8 @@ from torch import Tensor, nn
 __all__ = ["DQNNet", "MultiTaskNet", "ClassifierHead"]
 
 
-def _conv(cin: int, cout: int, k: int, s: int) -> list[nn.Module]:
-    return [nn.Conv2d(cin, cout, k, s, padding=(k // 2 if k == 3 else 0)), nn.ReLU(inplace=True)]
+def _conv(cin: int, cout: int, k: int, s: int, pad: int = 0) -> list[nn.Module]:
+    return [nn.Conv2d(cin, cout, k, s, padding=pad), nn.ReLU(inplace=True)]
 
 
 def _trunk() -> nn.Sequential:
@@ -37,7 +40,7 @@ def _trunk() -> nn.Sequential:
 
 
 def _branch() -> nn.Sequential:
-    return nn.Sequential(*_conv(64, 64, 3, 1), *_conv(64, 64, 3, 1), nn.Flatten())
+    return nn.Sequential(*_conv(64, 32, 3, 1, 1), *_conv(32, 32, 3, 1, 1), nn.Flatten())
 
 
 def _check_pixels(pixels: Tensor, size: int) -> Tensor:

@@ -1,0 +1,143 @@
+"""Environment steps per second: one batched OmniDetectionEnv against separate batch-1 envs.
+
+Both sides step the same number of slots (``--num-envs``, 64) with the same random actions
+on the same images (rendered synthetic 640 x 640 scenes, or hand-drawn ones when the
+renderer is unavailable), crops of ``--crop-size`` (84) pixels, resets included (TorchRL's
+``step_and_maybe_reset``). The batched env does one ``step`` for all slots; the loop does
+one ``step`` per slot. Prints both rates (slot steps per second) and their ratio, and the
+batched rate with the eight moves only (no trigger, hence no resets), which isolates what
+the resets cost.
+
+    python bench/env.py                 # 16 rendered images, about a minute on a CPU
+    python bench/env.py --quick         # 4 images, fewer steps: a few seconds
+    python bench/env.py --device cuda --threads 4
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import torch
+from tqdm import tqdm
+
+from omnidrl.camera import UnifiedCamera, look_down_pose
+from omnidrl.envs import NUM_ACTIONS, OmniDetectionEnv
+from omnidrl.geometry import box_mask
+
+
+def rendered_dataset(num_images: int, size: int) -> tuple[UnifiedCamera, torch.Tensor, torch.Tensor, torch.Tensor, str]:
+    """Images (M, 3, H, W) uint8, boxes (M, P, 5), valid (M, P) from the synthetic renderer."""
+    from omnidrl.data.render import RenderConfig, SceneRenderer, synthetic_camera
+
+    camera = synthetic_camera(size)
+    scenes = SceneRenderer(camera, RenderConfig(image_size=(size, size))).render_many(range(num_images), progress=True)
+    p = max(1, max(len(s.people) for s in scenes))
+    boxes = torch.zeros(num_images, p, 5)
+    valid = torch.zeros(num_images, p, dtype=torch.bool)
+    for i, scene in enumerate(scenes):
+        for j, person in enumerate(scene.people):
+            boxes[i, j] = torch.tensor(person.box)
+            valid[i, j] = True
+    return camera, torch.stack([s.image for s in scenes]), boxes, valid, "rendered"
+
+
+def drawn_dataset(num_images: int, size: int) -> tuple[UnifiedCamera, torch.Tensor, torch.Tensor, torch.Tensor, str]:
+    """The same, hand-drawn: one pedestrian region painted on a noisy background per image."""
+    f = 0.3 * size
+    camera = UnifiedCamera.from_opencv([[f, 0, size / 2], [0, f, size / 2], [0, 0, 1]], [0, 0, 0, 0], 0.9, (size, size), look_down_pose(1.3))
+    g = torch.Generator().manual_seed(0)
+    images = torch.randint(40, 90, (num_images, 3, size, size), generator=g, dtype=torch.uint8)
+    boxes = torch.zeros(num_images, 1, 5)
+    for i in range(num_images):
+        u = torch.rand(2, generator=g).tolist()
+        boxes[i, 0] = torch.tensor([1.2 + 3.0 * u[0], (2 * u[1] - 1) * math.pi, 0.0, 0.6, 1.7])
+        images[i, 0][box_mask(camera, boxes[i, 0].double())] = 220
+    return camera, images, boxes, torch.ones(num_images, 1, dtype=torch.bool), "hand-drawn"
+
+
+def make_dataset(num_images: int, size: int):
+    try:
+        return rendered_dataset(num_images, size)
+    except Exception as exc:  # noqa: BLE001 - any renderer failure: fall back, and say so
+        print(f"renderer unavailable ({type(exc).__name__}: {exc}); using hand-drawn images")
+        return drawn_dataset(num_images, size)
+
+
+def slot_steps_per_second(envs: list[OmniDetectionEnv], actions: torch.Tensor, warmup: int, sync) -> float:
+    """Slot steps per second of stepping ``envs`` (each a batch of ``actions.shape[1] // len(envs)``)
+    through ``actions`` (T, N) action indices, resetting finished slots."""
+    n = actions.shape[1]
+    per = n // len(envs)
+    tds = [env.reset() for env in envs]
+
+    def step(t: int) -> None:
+        for k, env in enumerate(envs):
+            a = actions[t, k * per : (k + 1) * per].to(env.device)
+            tds[k].set("action", torch.nn.functional.one_hot(a, NUM_ACTIONS))
+            _, tds[k] = env.step_and_maybe_reset(tds[k])
+
+    for t in range(warmup):
+        step(t)
+    sync()
+    steps = actions.shape[0] - warmup
+    start = time.perf_counter()
+    for t in tqdm(range(warmup, actions.shape[0]), desc=f"{len(envs)} env(s) x {per} slot(s)", unit="step", leave=False):
+        step(t)
+    sync()
+    return steps * n / (time.perf_counter() - start)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--num-envs", type=int, default=64, help="N, the slots stepped on each side")
+    p.add_argument("--crop-size", type=int, default=84)
+    p.add_argument("--images", type=int, default=16)
+    p.add_argument("--image-size", type=int, default=640)
+    p.add_argument("--steps", type=int, default=60, help="timed steps of every slot")
+    p.add_argument("--crop-mode", default="enclosing", choices=("enclosing", "rectified"))
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quick", action="store_true", help="4 images and 10 steps: a check that it runs")
+    args = p.parse_args()
+    if args.quick:
+        args.images, args.steps = min(args.images, 4), min(args.steps, 10)
+    if args.num_envs < 1 or args.steps < 1 or args.images < 1:
+        p.error("--num-envs, --steps and --images must be >= 1")
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+
+    camera, images, boxes, valid, source = make_dataset(args.images, args.image_size)
+    options = dict(crop_size=args.crop_size, crop_mode=args.crop_mode, history_length=10, box_features=True,
+                   device=device, seed=args.seed)
+    batched = OmniDetectionEnv(camera, images, boxes, valid, num_envs=args.num_envs, **options)
+    singles = [OmniDetectionEnv(camera, images, boxes, valid, num_envs=1, **options) for _ in range(args.num_envs)]
+    warmup = 3
+    g = torch.Generator().manual_seed(args.seed)
+    actions = torch.randint(0, NUM_ACTIONS, (warmup + args.steps, args.num_envs), generator=g)
+
+    batched_rate = slot_steps_per_second([batched], actions, warmup, sync)
+    loop_rate = slot_steps_per_second(singles, actions, warmup, sync)
+    # the same batched env with the eight moves only: no episode ends (for --steps < max_steps - 3 = 97), so no
+    # resets; the difference with the first rate is what the resets cost
+    moves_rate = slot_steps_per_second([batched], actions % (NUM_ACTIONS - 1), warmup, sync)
+    print(f"{args.images} {source} images {args.image_size}x{args.image_size}, crops {args.crop_size}x{args.crop_size} "
+          f"({args.crop_mode}), N = {args.num_envs}, {args.steps} timed steps, device {device}, "
+          f"torch threads {torch.get_num_threads()}")
+    rows = [
+        (f"one batched env (N = {args.num_envs})", f"{batched_rate:9.1f} slot steps/s"),
+        (f"{args.num_envs} batch-1 envs stepped in a loop", f"{loop_rate:9.1f} slot steps/s"),
+        ("ratio", f"{batched_rate / loop_rate:9.1f}x"),
+        ("one batched env, moves only (no resets)", f"{moves_rate:9.1f} slot steps/s"),
+    ]
+    width = max(len(label) for label, _ in rows)
+    for label, value in rows:
+        print(f"{label.ljust(width)} : {value}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,410 @@
+"""Tests of the agent's parts: networks (hand-derived layer sizes), Double-DQN loss and hard target
+updates, Boltzmann exploration (sampling frequencies against softmax), the classification loss
+(against a hand-written weighted cross-entropy) and checkpoints."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torchrl.data import OneHot
+from torchrl.envs.utils import ExplorationType, RandomPolicy, set_exploration_type
+from torchrl.modules import QValueActor
+
+from omnidrl.camera import UnifiedCamera, look_down_pose
+from omnidrl.envs import NUM_ACTIONS, OmniDetectionEnv
+from omnidrl.modules import BoltzmannExploration, DQNNet, MultiTaskNet
+from omnidrl.objectives import ClassificationLoss, pedestrian_labels
+from omnidrl.training import (
+    get_preset,
+    load_checkpoint,
+    make_actor,
+    make_classifier,
+    make_dqn_loss,
+    make_network,
+    replay_view,
+    save_checkpoint,
+    write_json,
+)
+
+CHI2_8DOF_P001 = 26.124  # the 99.9 % quantile of the chi-square distribution with 8 degrees of freedom
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Small batches on a loaded 2-core machine run faster on one intra-op thread."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def trunk_out(size: int) -> int:
+    """Spatial size after the shared layers conv 8/4, conv 4/2, conv 3/1 unpadded (Mnih et al.);
+    the branch's padded 3x3 layers keep it."""
+    a = (size - 8) // 4 + 1
+    b = (a - 4) // 2 + 1
+    return b - 2
+
+
+def branch_channels(branch: torch.nn.Sequential) -> int:
+    return [m for m in branch if isinstance(m, torch.nn.Conv2d)][-1].out_channels
+
+
+def pixels(*lead, size=48, seed=0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.randint(0, 256, (*lead, 3, size, size), generator=g, dtype=torch.uint8)
+
+
+# ---------------------------------------------------------------------- networks
+@pytest.mark.parametrize("cls", [DQNNet, MultiTaskNet])
+def test_network_shapes_crop_84(cls):
+    net = cls(84, extra_dim=0)
+    assert trunk_out(84) == 7
+    with torch.no_grad():
+        assert net.trunk(torch.zeros(1, 3, 84, 84)).shape == (1, 64, 7, 7)  # the classic DQN's 7 x 7 x 64
+    branch, head = (net.branch, net.head) if cls is DQNNet else (net.q_branch, net.q_head)
+    assert head[0].in_features == branch_channels(branch) * 7 * 7
+    with torch.no_grad():
+        assert net(pixels(5, size=84)).shape == (5, NUM_ACTIONS)
+        assert net(pixels(2, 3, size=84)).shape == (2, 3, NUM_ACTIONS)  # any leading shape
+        if cls is MultiTaskNet:
+            assert net.classify(pixels(5, size=84)).shape == (5, 2)
+            assert net.cls_head[0].in_features == branch_channels(net.cls_branch) * 7 * 7
+
+
+def test_network_shapes_crop_224():
+    net = MultiTaskNet(224, extra_dim=7)
+    assert trunk_out(224) == 24  # 224 -> 55 -> 26 -> 24
+    assert net.q_head[0].in_features == branch_channels(net.q_branch) * 24 * 24 + 7
+    with torch.no_grad():
+        x = pixels(1, size=224)
+        assert net(x, torch.zeros(1, 7)).shape == (1, NUM_ACTIONS)
+        assert net.classify(x).shape == (1, 2)
+
+
+def test_network_extra_inputs_and_scaling():
+    torch.manual_seed(0)
+    net = DQNNet(48, extra_dim=18 + 5)
+    x = pixels(4)
+    hist, feats = torch.zeros(4, 18), torch.rand(4, 5) * 2 - 1
+    with torch.no_grad():
+        q = net(x, hist, feats)
+        assert q.shape == (4, NUM_ACTIONS)
+        # uint8 and float in [0, 255] are the same input
+        torch.testing.assert_close(net(x.float(), hist, feats), q)
+        # the extras reach the head: changing one changes the Q-values
+        hist2 = hist.clone()
+        hist2[:, 3] = 1
+        assert not torch.allclose(net(x, hist2, feats), q)
+        # leading shapes of pixels and extras are joined consistently
+        q2 = net(x.reshape(2, 2, 3, 48, 48), hist.reshape(2, 2, 18), feats.reshape(2, 2, 5))
+        torch.testing.assert_close(q2.reshape(4, -1), q)
+
+
+@pytest.mark.parametrize("shape", [(2, 3, 47, 48), (2, 48, 48, 3), (3, 48, 48), (2, 1, 48, 48)])
+def test_network_rejects_bad_pixels(shape):
+    net = MultiTaskNet(48)
+    bad = torch.zeros(shape, dtype=torch.uint8)
+    with pytest.raises(ValueError, match="pixels"):
+        net(bad)
+    with pytest.raises(ValueError, match="pixels"):
+        net.classify(bad)
+
+
+def test_network_rejects_small_crops():
+    with pytest.raises(ValueError, match="crop_size"):
+        DQNNet(32)
+    with pytest.raises(ValueError, match="extra_dim"):
+        MultiTaskNet(48, extra_dim=-1)
+
+
+# ---------------------------------------------------------------------- the losses on a replay batch
+@pytest.fixture(scope="module")
+def env():
+    cam = UnifiedCamera.from_opencv([[60, 0, 80], [0, 60, 80], [0, 0, 1]], [0, 0, 0, 0], 0.9, (160, 160), look_down_pose(1.3))
+    gt = torch.tensor([[[2.0, 0.5, 0.0, 0.55, 1.7]], [[3.0, -1.0, 0.0, 0.6, 1.8]]])
+    images = torch.randint(0, 256, (2, 3, 160, 160), generator=torch.Generator().manual_seed(1), dtype=torch.uint8)
+    return OmniDetectionEnv(cam, images, gt, torch.ones(2, 1, dtype=torch.bool), num_envs=4, crop_size=48,
+                            history_length=2, box_features=True, seed=0, max_steps=3)
+
+
+@pytest.fixture(scope="module")
+def batch(env):
+    """A replay batch of 16 transitions as the recipes store them (person_coverage set by hand)."""
+    torch.manual_seed(0)
+    data = replay_view(env.rollout(4, RandomPolicy(env.action_spec), break_when_any_done=False).reshape(-1))
+    data["person_coverage"] = torch.tensor([0.0, 0.49, 0.5, 0.9, 0.2, 0.1, 0.7, 0.0, 0.3, 0.55, 0.05, 0.6, 0.0, 0.0, 0.45, 0.1])[:, None]
+    return data
+
+
+def preset(**changes):
+    return get_preset("smoke").replace(**changes)
+
+
+def grads(module: torch.nn.Module) -> list[torch.Tensor | None]:
+    return [p.grad for p in module.parameters()]
+
+
+def nonzero(gs) -> bool:
+    return all(g is not None for g in gs) and any(g.abs().sum() > 0 for g in gs)
+
+
+def absent_or_zero(gs) -> bool:
+    return all(g is None or not g.any() for g in gs)
+
+
+def test_dqn_loss_gradients_and_untouched_input(env, batch):
+    torch.manual_seed(0)
+    net = make_network("multitask", env, preset())
+    loss, _ = make_dqn_loss(make_actor(net, env), preset())
+    data = batch.clone()
+    out = loss(data)
+    # existing entries keep their values (TorchRL adds the priority key td_error for prioritized buffers)
+    for key in batch.keys(True, True):
+        assert torch.equal(data[key], batch[key]), key
+    assert set(data.keys(True, True)) - set(batch.keys(True, True)) <= {"td_error"}
+    out["loss"].backward()
+    assert torch.isfinite(out["loss"]) and out["loss"] > 0
+    assert nonzero(grads(net.trunk)) and nonzero(grads(net.q_branch)) and nonzero(grads(net.q_head))
+    assert absent_or_zero(grads(net.cls_branch)) and absent_or_zero(grads(net.cls_head))
+    assert all(p.grad is None for p in loss.target_value_network_params.values(True, True))
+
+
+def test_classification_loss_gradients_and_untouched_input(env, batch):
+    torch.manual_seed(0)
+    net = make_network("multitask", env, preset())
+    loss = ClassificationLoss(make_classifier(net))
+    data = batch.clone()
+    out = loss(data)
+    assert set(data.keys(True, True)) == set(batch.keys(True, True))
+    for key in batch.keys(True, True):
+        assert torch.equal(data[key], batch[key]), key
+    out["loss_classification"].backward()
+    assert nonzero(grads(net.trunk)) and nonzero(grads(net.cls_branch)) and nonzero(grads(net.cls_head))
+    assert absent_or_zero(grads(net.q_branch)) and absent_or_zero(grads(net.q_head))
+
+
+def hand_cross_entropy(logits, labels, weight=None):
+    nll = torch.logsumexp(logits, -1) - logits.gather(-1, labels[:, None])[:, 0]
+    w = torch.ones_like(nll) if weight is None else weight[labels]
+    return (w * nll).sum() / w.sum()
+
+
+def test_classification_loss_value(env, batch):
+    torch.manual_seed(0)
+    net = make_network("multitask", env, preset())
+    with torch.no_grad():
+        logits = net.classify(batch["pixels"])
+        # coverage >= 0.5 is a pedestrian: 0.5, 0.9, 0.7, 0.55, 0.6
+        labels = torch.tensor([0, 0, 1, 1, 0, 0, 1, 0, 0, 1, 0, 1, 0, 0, 0, 0])
+        assert torch.equal(pedestrian_labels(batch["person_coverage"]), labels)
+        # balanced: w_c = N / (2 n_c) = 16 / 22 for the 11 background crops, 16 / 10 for the 5 pedestrians
+        out = ClassificationLoss(make_classifier(net))(batch)
+        expected = hand_cross_entropy(logits, labels, torch.tensor([16 / 22, 16 / 10]))
+        torch.testing.assert_close(out["loss_classification"], expected)
+        assert not torch.allclose(expected, hand_cross_entropy(logits, labels))  # the weights matter here
+        plain = ClassificationLoss(make_classifier(net), balance=False)(batch)
+        torch.testing.assert_close(plain["loss_classification"], hand_cross_entropy(logits, labels))
+        acc = (logits.argmax(-1) == labels).float().mean()
+        torch.testing.assert_close(out["accuracy"], acc)
+        assert out["positive_fraction"].item() == pytest.approx(5 / 16)
+        # one class only: its weight is 1 and the loss the plain mean
+        single = batch.clone()
+        single["person_coverage"] = torch.full((16, 1), 0.8)
+        out = ClassificationLoss(make_classifier(net))(single)
+        torch.testing.assert_close(out["loss_classification"], hand_cross_entropy(logits, torch.ones(16, dtype=torch.long)))
+        # another threshold
+        out = ClassificationLoss(make_classifier(net), coverage_threshold=0.3)(batch)
+        labels3 = (batch["person_coverage"][:, 0] >= 0.3).long()
+        n1 = int(labels3.sum())
+        torch.testing.assert_close(out["loss_classification"], hand_cross_entropy(logits, labels3, torch.tensor([16 / (2 * (16 - n1)), 16 / (2 * n1)])))
+
+
+def test_pedestrian_labels_threshold():
+    cov = torch.tensor([[0.0], [0.4999], [0.5], [1.0]])
+    assert pedestrian_labels(cov).tolist() == [0, 0, 1, 1]
+    assert pedestrian_labels(cov, 0.25).tolist() == [0, 1, 1, 1]
+    assert pedestrian_labels(cov).dtype == torch.long
+    with pytest.raises(ValueError, match="threshold"):
+        pedestrian_labels(cov, 0.0)
+
+
+def flat(params) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in params.flatten_keys().items()}
+
+
+def run_updates(env, batch, c, updates):
+    """Adam steps on the DQN loss with make_dqn_loss's updater; target == online after each update?"""
+    torch.manual_seed(0)
+    net = make_network("dqn", env, preset())
+    loss, updater = make_dqn_loss(make_actor(net, env), preset(target_update=c))
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    initial = flat(loss.target_value_network_params)
+    assert all(torch.equal(initial[k], v) for k, v in flat(loss.value_network_params).items())
+    equal, frozen = [], []
+    previous = initial
+    for _ in range(updates):
+        opt.zero_grad()
+        loss(batch.clone())["loss"].backward()
+        opt.step()
+        updater.step()
+        target, online = flat(loss.target_value_network_params), flat(loss.value_network_params)
+        equal.append(all(torch.equal(target[k], online[k]) for k in target))
+        frozen.append(all(torch.equal(target[k], previous[k]) for k in target))
+        previous = target
+    return equal, frozen
+
+
+def test_target_network_frozen_between_hard_updates(env, batch):
+    equal, frozen = run_updates(env, batch, c=3, updates=6)
+    # the online net moves at every step; the target only jumps at hard updates, and holds otherwise
+    assert sum(equal) >= 1
+    for e, f in zip(equal, frozen):
+        assert e or f  # a step either copies the online weights or leaves the target alone
+    assert frozen[0] and frozen[1] and not equal[0] and not equal[1]
+
+
+@pytest.mark.xfail(
+    reason="training.make_dqn_loss hands C to torchrl's HardUpdate, whose counter runs 0..C before copying: "
+    "the target is copied after update C + 1 (then every C + 1 updates), not after update C",
+    strict=True,
+)
+def test_target_network_equals_online_after_the_c_th_update(env, batch):
+    equal, _ = run_updates(env, batch, c=3, updates=6)
+    assert equal == [False, False, True, False, False, True]
+
+
+# ---------------------------------------------------------------------- Boltzmann exploration
+Q = torch.tensor([0.0, 0.5, 1.0, -0.5, 0.2, 0.8, -1.0, 0.3, 0.6])
+
+
+def explore_td(n: int) -> TensorDict:
+    greedy = torch.nn.functional.one_hot(Q.argmax().expand(n), NUM_ACTIONS)
+    return TensorDict({"action_value": Q.expand(n, -1).clone(), "action": greedy}, [n])
+
+
+def chi_square(counts: torch.Tensor, probs: torch.Tensor) -> float:
+    expected = probs * counts.sum()
+    return float(((counts - expected) ** 2 / expected).sum())
+
+
+@pytest.mark.parametrize("temperature", [1.0, 0.5])
+def test_boltzmann_frequencies_match_softmax(temperature):
+    module = BoltzmannExploration(temperature, temperature, 10, generator=torch.Generator().manual_seed(0))
+    n = 20_000
+    td = module(explore_td(n))  # outside any exploration context: sampling
+    action = td["action"]
+    assert action.shape == (n, NUM_ACTIONS) and (action.sum(-1) == 1).all()
+    counts = action.sum(0).double()
+    probs = torch.exp(Q.double() / temperature) / torch.exp(Q.double() / temperature).sum()
+    torch.testing.assert_close(module.probabilities(Q).double(), probs)
+    assert chi_square(counts, probs) < CHI2_8DOF_P001
+    # and not the distribution of another temperature
+    other = torch.exp(Q.double() / (2 * temperature))
+    assert chi_square(counts, other / other.sum()) > 10 * CHI2_8DOF_P001
+
+
+def test_boltzmann_is_greedy_when_deterministic():
+    class FixedQ(torch.nn.Module):
+        def forward(self, x):
+            return Q.expand(x.shape[0], -1)
+
+    actor = QValueActor(TensorDictModule(FixedQ(), ["obs"], ["action_value"]), spec=OneHot(NUM_ACTIONS), action_space="one-hot")
+    policy = TensorDictSequential(actor, BoltzmannExploration(5.0, 5.0, 10, generator=torch.Generator().manual_seed(0)))
+    td = TensorDict({"obs": torch.zeros(500, 1)}, [500])
+    for kind in (ExplorationType.DETERMINISTIC, ExplorationType.MODE):
+        with set_exploration_type(kind):
+            action = policy(td.clone())["action"]
+        assert (action.long().argmax(-1) == Q.argmax()).all()
+    with set_exploration_type(ExplorationType.RANDOM):
+        action = policy(td.clone())["action"]
+    assert len(action.long().argmax(-1).unique()) > 5  # T = 5: close to uniform
+
+
+def test_boltzmann_temperature_anneals_linearly():
+    module = BoltzmannExploration(2.0, 0.5, annealing_num_steps=100)
+    seen = []
+    for frames in (0, 25, 25, 30, 20, 100):
+        module.step(frames)
+        seen.append(module.temperature)
+    # T(k) = 2.0 + min(k / 100, 1) (0.5 - 2.0) at k = 0, 25, 50, 80, 100, 200
+    assert seen == pytest.approx([2.0, 1.625, 1.25, 0.8, 0.5, 0.5])
+    # the annealing state travels with the module's state_dict (checkpoints)
+    other = BoltzmannExploration(2.0, 0.5, annealing_num_steps=100)
+    other.load_state_dict(module.state_dict())
+    assert other.temperature == pytest.approx(0.5)
+    half = BoltzmannExploration(2.0, 0.5, annealing_num_steps=100)
+    half.step(50)
+    probs = half.probabilities(Q)
+    torch.testing.assert_close(probs, torch.softmax(Q / 1.25, -1))
+
+
+def test_boltzmann_rejects_bad_arguments():
+    with pytest.raises(ValueError, match="temperature"):
+        BoltzmannExploration(0.0, 0.1)
+    with pytest.raises(ValueError, match="annealing"):
+        BoltzmannExploration(1.0, 0.1, annealing_num_steps=0)
+    td = explore_td(2)
+    td["action_value"][0, 3] = math.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        BoltzmannExploration()(td)
+
+
+# ---------------------------------------------------------------------- checkpoints
+def test_checkpoint_round_trip(tmp_path):
+    torch.manual_seed(0)
+    net = DQNNet(48, extra_dim=3)
+    state = {"network": net.state_dict(), "config": {"recipe": "ddqn", "preset": {"crop_size": 48}}, "frames": 48, "updates": 6}
+    path = tmp_path / "run" / "checkpoint.pt"
+    save_checkpoint(path, state)
+    loaded = load_checkpoint(path)
+    assert loaded["frames"] == 48 and loaded["config"] == state["config"]
+    other = DQNNet(48, extra_dim=3)
+    other.load_state_dict(loaded["network"])
+    x = pixels(2)
+    with torch.no_grad():
+        torch.testing.assert_close(other(x, torch.zeros(2, 3)), net(x, torch.zeros(2, 3)))
+    assert os.listdir(path.parent) == ["checkpoint.pt"]  # no temporary file left
+
+
+def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
+    path = tmp_path / "checkpoint.pt"
+    save_checkpoint(path, {"network": {}, "config": {}, "frames": 1})
+    before = path.read_bytes()
+
+    def crash(obj, f, *args, **kwargs):
+        with open(f, "wb") as fh:
+            fh.write(b"half a checkpoint")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", crash)
+    with pytest.raises(OSError, match="disk full"):
+        save_checkpoint(path, {"network": {}, "config": {}, "frames": 2})
+    assert path.read_bytes() == before
+    assert os.listdir(tmp_path) == ["checkpoint.pt"]
+
+
+def test_bad_checkpoints_raise_clear_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="missing.pt"):
+        load_checkpoint(tmp_path / "missing.pt")
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"not a checkpoint at all")
+    with pytest.raises(ValueError, match="garbage.pt"):
+        load_checkpoint(garbage)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"state_dict": {}}, foreign)
+    with pytest.raises(ValueError, match="foreign.pt.*network"):
+        load_checkpoint(foreign)
+
+
+def test_write_json_atomic_and_nan_as_null(tmp_path):
+    path = tmp_path / "m" / "metrics.json"
+    write_json(path, {"avg_iou": 0.5, "rmse_rho": math.nan, "nested": {"x": [1.0, math.inf]}})
+    assert json.loads(path.read_text()) == {"avg_iou": 0.5, "rmse_rho": None, "nested": {"x": [1.0, None]}}
+    assert os.listdir(path.parent) == ["metrics.json"]

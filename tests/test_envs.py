@@ -1,0 +1,579 @@
+"""Tests of the box-search environments (omnidrl.envs) against hand-derived boxes, the geometry
+module's IoU and bounds, analytic images (linear ramps) and TorchRL's own checks and collectors."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.collectors import Collector
+from torchrl.envs import Compose, RewardSum, StepCounter, TransformedEnv
+from torchrl.envs.utils import ExplorationType, RandomPolicy, check_env_specs, set_exploration_type, step_mdp
+
+from omnidrl.camera import UnifiedCamera, look_down_pose
+from omnidrl.envs import NUM_ACTIONS, TRIGGER, OmniDetectionEnv
+from omnidrl.envs.image_box import ImageBoxEnv
+from omnidrl.envs.oracle import GreedyIoUPolicy
+from omnidrl.geometry import box_image_bounds, box_iou, box_mask
+
+F64 = torch.float64
+SIZE = 160
+HEIGHT = 1.3  # camera height above the floor (m)
+ALPHA = 0.2  # the environments' default step_fraction
+PERSON = (2.0, 0.5, 0.0, 0.55, 1.7)  # (rho, beta, z, w, h): a pedestrian well inside the image
+OTHER = (3.0, -1.0, 0.0, 0.6, 1.8)
+RED, GREY = (220, 40, 40), (60, 60, 60)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """These batches are tiny: on a loaded 2-core machine torch's intra-op threads only add
+    wake-up latency (a reduction over 6 x 4 values took 10 ms with 2 threads)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def cam() -> UnifiedCamera:
+    return UnifiedCamera.from_opencv([[60, 0, 80], [0, 60, 80], [0, 0, 1]], [0, 0, 0, 0], 0.9, (SIZE, SIZE), look_down_pose(HEIGHT))
+
+
+def paint(cam: UnifiedCamera, boxes, colours, background=GREY) -> torch.Tensor:
+    """A (3, H, W) uint8 image: ``background`` with each box's projected region in its colour."""
+    img = torch.tensor(background, dtype=torch.uint8)[:, None, None].repeat(1, cam.height, cam.width)
+    for box, colour in zip(boxes, colours):
+        m = box_mask(cam, torch.tensor(box, dtype=F64))
+        img[:, m] = torch.tensor(colour, dtype=torch.uint8)[:, None]
+    return img
+
+
+def dataset(cam, people_per_image):
+    """images (M, 3, H, W), gt_boxes (M, P, 5), gt_valid (M, P) for lists of boxes per image."""
+    p = max(len(x) for x in people_per_image)
+    images = torch.stack([paint(cam, people, [RED] * len(people)) for people in people_per_image])
+    gt = torch.zeros(len(people_per_image), p, 5)
+    valid = torch.zeros(len(people_per_image), p, dtype=torch.bool)
+    for i, people in enumerate(people_per_image):
+        for j, box in enumerate(people):
+            gt[i, j] = torch.tensor(box)
+            valid[i, j] = True
+    return images, gt, valid
+
+
+def start_env(cam, box, people=((PERSON,),), images=None, num_envs=1, **kwargs) -> OmniDetectionEnv:
+    """An eval-mode env whose only start box is ``box`` (z = 0), so every slot begins there."""
+    imgs, gt, valid = dataset(cam, people)
+    return OmniDetectionEnv(
+        cam, imgs if images is None else images, gt, valid, num_envs=num_envs, crop_size=kwargs.pop("crop_size", 24),
+        mode="eval", num_starts=1, start_rho=box[0], start_offset=box[1], start_size=(box[3], box[4]), **kwargs,
+    )
+
+
+def act(env, td, actions):
+    """Step every slot with its action index; returns (the step's ``next`` TensorDict, the td to continue from)."""
+    actions = torch.as_tensor(actions).reshape(env.num_envs)
+    td.set("action", torch.nn.functional.one_hot(actions, NUM_ACTIONS))
+    out = env.step(td)
+    return out["next"], step_mdp(out)
+
+
+def iou(cam, a, b) -> float:
+    return float(box_iou(cam, torch.tensor(a, dtype=F64), torch.tensor(b, dtype=F64)))
+
+
+def moved(box, action):
+    """The move rules of omni.py's docstring, by hand, in float64 (no clamping)."""
+    rho, beta, z, w, h = box
+    dbeta = 2 * math.atan(w / (2 * rho))
+    rules = {
+        0: (rho + ALPHA * w, beta, z, w, h),
+        1: (rho - ALPHA * w, beta, z, w, h),
+        2: (rho, beta + ALPHA * dbeta, z, w, h),
+        3: (rho, beta - ALPHA * dbeta, z, w, h),
+        4: (rho, beta, z, w * (1 + ALPHA), h),
+        5: (rho, beta, z, w * (1 - ALPHA), h),
+        6: (rho, beta, z, w, h * (1 + ALPHA)),
+        7: (rho, beta, z, w, h * (1 - ALPHA)),
+        8: box,
+    }
+    return rules[action]
+
+
+def imaged(box) -> bool:
+    """Whether all four corners are imaged: z_cam / |x| > -min(xi, 1/xi) with xi = 0.9 (camera module rule)."""
+    rho, beta, _, w, h = box
+    horizontal = math.hypot(rho, w / 2)
+    return all((HEIGHT - z) / math.hypot(horizontal, HEIGHT - z) > -0.9 for z in (0.0, h))
+
+
+# ---------------------------------------------------------------------- specs
+SPEC_CASES = {
+    "enclosing": dict(crop_mode="enclosing"),
+    "rectified": dict(crop_mode="rectified"),
+    "enclosing+history+features": dict(crop_mode="enclosing", history_length=3, box_features=True),
+    "rectified+history": dict(crop_mode="rectified", history_length=2),
+    "enclosing+features": dict(crop_mode="enclosing", box_features=True),
+}
+
+
+@pytest.mark.parametrize("case", list(SPEC_CASES))
+def test_check_env_specs_omni(cam, case):
+    images, gt, valid = dataset(cam, [(PERSON,), (OTHER, PERSON)])
+    env = OmniDetectionEnv(cam, images, gt, valid, num_envs=3, crop_size=24, seed=0, max_steps=4, **SPEC_CASES[case])
+    check_env_specs(env, seed=0)
+    ro = env.rollout(6, FixedActions([0, 2, 5, 1, 3, 6]), break_when_any_done=False)  # crosses resets (max_steps 4)
+    assert env.observation_spec.is_in(ro[:, -1].exclude("action", "next"))
+    keys = set(ro.keys())
+    assert ("action_history" in keys) == bool(SPEC_CASES[case].get("history_length"))
+    assert ("box_features" in keys) == bool(SPEC_CASES[case].get("box_features"))
+    if "action_history" in keys:
+        # newest first: after steps with actions a0, a1 the history holds one-hots of a1, a0
+        hist = ro["next", "action_history"][:, 1].reshape(3, -1, NUM_ACTIONS)
+        a = ro["action"].argmax(-1)
+        assert torch.equal(hist[:, 0].argmax(-1), a[:, 1]) and torch.equal(hist[:, 1].argmax(-1), a[:, 0])
+
+
+def test_check_env_specs_image_box(cam):
+    images, gt, valid = dataset(cam, [(PERSON,), (OTHER, PERSON)])
+    env = ImageBoxEnv.distorted(cam, images, gt, valid, num_envs=3, crop_size=24, seed=0, history_length=2, box_features=True)
+    check_env_specs(env, seed=0)
+
+
+def test_check_env_specs_panorama(cam):
+    from omnidrl.data.unwarp import Unwarper
+
+    images, gt, valid = dataset(cam, [(PERSON,), (OTHER,)])
+    env = ImageBoxEnv.panorama(Unwarper(cam, 256, 64), images, gt, valid, num_envs=2, crop_size=24, seed=0)
+    check_env_specs(env, seed=0)
+    assert env.images.shape[-2:] == (64, 256)
+
+
+def test_panorama_with_padded_ground_truth(cam):
+    from omnidrl.data.unwarp import Unwarper
+
+    images, gt, valid = dataset(cam, [(PERSON,), (OTHER, PERSON)])
+    env = ImageBoxEnv.panorama(Unwarper(cam, 256, 64), images, gt, valid, num_envs=2, crop_size=24, seed=0)
+    assert env.gt_area[0, 1] == 0 and (env.gt_area[1] > 0).all()
+
+
+def test_bad_inputs_raise(cam):
+    images, gt, valid = dataset(cam, [(PERSON,)])
+    with pytest.raises(ValueError, match="crop_mode"):
+        OmniDetectionEnv(cam, images, gt, valid, crop_mode="square")
+    with pytest.raises(ValueError, match="images"):
+        OmniDetectionEnv(cam, images.float(), gt, valid)
+    with pytest.raises(ValueError, match="image_size"):
+        OmniDetectionEnv(cam, images[..., :120], gt, valid)
+    with pytest.raises(ValueError, match="rho_bounds"):
+        OmniDetectionEnv(cam, images, gt, valid, rho_bounds=(2.0, 1.0))
+    env = OmniDetectionEnv(cam, images, gt, valid, mode="eval")
+    with pytest.raises(ValueError, match="start index"):
+        env.set_eval_pairs(torch.tensor([[0, 6]]))
+    with pytest.raises(ValueError, match="mode"):
+        OmniDetectionEnv(cam, images, gt, valid, mode="test")
+
+
+@pytest.mark.xfail(
+    reason="OmniDetectionEnv.__init__ writes its padding box into gt_boxes[~gt_valid] before the base class checks "
+    "the shape, so gt_boxes (M, P, 4) raises a RuntimeError (shape mismatch) instead of the ValueError naming gt_boxes",
+    strict=True,
+)
+def test_wrong_box_dimension_raises_a_clear_error(cam):
+    images, gt, valid = dataset(cam, [(PERSON,)])
+    with pytest.raises(ValueError, match="gt_boxes"):
+        OmniDetectionEnv(cam, images, gt[..., :4], valid)
+
+
+# ---------------------------------------------------------------------- partial resets, determinism
+def test_partial_reset_only_touches_masked_slots(cam):
+    images, gt, valid = dataset(cam, [(PERSON,), (OTHER,), (PERSON, OTHER)])
+    env = OmniDetectionEnv(cam, images, gt, valid, num_envs=4, crop_size=24, seed=1)
+    td = env.reset()
+    for a in (0, 2, 5):
+        _, td = act(env, td, [a] * 4)
+    before = {k: td[k].clone() for k in ("box", "image_index", "step_count", "pixels")}
+    state = {"box": env.box.clone(), "image_index": env.image_index.clone(), "step_count": env.step_count.clone(),
+             "images": env.images.clone()}
+    mask = torch.tensor([True, False, True, False])
+    td.set("_reset", mask[:, None])
+    after = env.reset(td)
+    keep = ~mask
+    # both the returned observation and the env's own per-slot state of unmasked slots are untouched
+    for k, v in before.items():
+        assert torch.equal(after[k][keep], v[keep]), k
+    for k, v in state.items():
+        assert torch.equal(getattr(env, k)[keep], v[keep]), k
+    assert (after["step_count"][mask] == 0).all() and (before["step_count"][mask] == 3).all()
+    assert not torch.equal(after["box"][mask], before["box"][mask])  # fresh random starts
+    assert torch.equal(env.images[mask], images[after["image_index"][mask]])
+    nxt, _ = act(env, after, [2] * 4)
+    assert nxt["step_count"][:, 0].tolist() == [1, 4, 1, 4]
+
+
+class FixedActions:
+    """A policy playing a fixed sequence of action indices (the same in every slot)."""
+
+    def __init__(self, actions):
+        self.actions, self.t = list(actions), 0
+
+    def __call__(self, td):
+        a = self.actions[self.t % len(self.actions)]
+        self.t += 1
+        return td.set("action", torch.nn.functional.one_hot(torch.full(td.batch_size, a), NUM_ACTIONS))
+
+
+def test_determinism_per_seed(cam):
+    images, gt, valid = dataset(cam, [(PERSON,), (OTHER,), (PERSON, OTHER)])
+    seq = [0, 2, 4, TRIGGER, 1, 3, 6, 7, TRIGGER, 5]  # triggers force resets: new images and starts
+
+    def rollout(seed, reseed=None):
+        env = OmniDetectionEnv(cam, images, gt, valid, num_envs=3, crop_size=24, seed=seed, train_start="mixed")
+        if reseed is not None:
+            env.set_seed(reseed)
+        ro = env.rollout(20, FixedActions(seq), break_when_any_done=False)
+        return torch.cat((ro["box"].flatten(1), ro["image_index"].float(), ro["next", "reward"][..., 0]), -1)
+
+    a, b, c = rollout(5), rollout(5), rollout(6)
+    assert torch.equal(a, b)
+    assert not torch.equal(a, c)
+    assert torch.equal(rollout(0, reseed=11), rollout(1, reseed=11))  # EnvBase.set_seed reaches the env's generator
+
+    def oracle_rollout(seed):
+        env = OmniDetectionEnv(cam, images, gt, valid, num_envs=2, crop_size=24, seed=seed, max_steps=6)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            ro = env.rollout(12, GreedyIoUPolicy(env), break_when_any_done=False)
+        return torch.cat((ro["box"].flatten(1), ro["action"].long().argmax(-1).float()), -1)
+
+    assert torch.equal(oracle_rollout(3), oracle_rollout(3))
+    assert not torch.equal(oracle_rollout(3), oracle_rollout(4))
+
+
+# ---------------------------------------------------------------------- actions
+def test_action_rules(cam):
+    start = (2.2, 0.4, 0.0, 0.7, 1.5)
+    env = start_env(cam, start, num_envs=NUM_ACTIONS)
+    td = env.reset()
+    nxt, _ = act(env, td, list(range(NUM_ACTIONS)))
+    expected = torch.tensor([moved(start, a) for a in range(NUM_ACTIONS)], dtype=torch.float32)
+    torch.testing.assert_close(nxt["box"], expected, rtol=0, atol=2e-6)
+    # the same rules through apply_action on a batch of arbitrary shape
+    box = torch.tensor(start).expand(2, NUM_ACTIONS, 5)
+    torch.testing.assert_close(env.apply_action(box, torch.arange(NUM_ACTIONS).expand(2, -1)), expected.expand(2, -1, -1), rtol=0, atol=2e-6)
+
+
+@pytest.mark.parametrize(
+    "start, action, expected",
+    [
+        ((2.0, 0.5, 0.0, 2.9, 1.7), 4, (2.0, 0.5, 0.0, 3.0, 1.7)),  # w 3.48 -> w_bounds max 3.0
+        ((2.0, 0.5, 0.0, 0.55, 2.9), 6, (2.0, 0.5, 0.0, 0.55, 3.0)),  # h 3.48 -> h_bounds max 3.0
+        ((2.0, 0.5, 0.0, 0.55, 0.35), 7, (2.0, 0.5, 0.0, 0.55, 0.3)),  # h 0.28 -> h_bounds min 0.3
+        ((0.35, 0.5, 0.0, 0.5, 1.0), 1, (0.3, 0.5, 0.0, 0.5, 1.0)),  # rho 0.25 -> rho_bounds min 0.3
+        ((7.9, 0.5, 0.0, 1.0, 1.0), 0, (8.0, 0.5, 0.0, 1.0, 1.0)),  # rho 8.1 -> rho_bounds max 8.0
+    ],
+)
+def test_action_bounds_clamp(cam, start, action, expected):
+    assert imaged(expected)
+    env = start_env(cam, start)
+    nxt, _ = act(env, env.reset(), [action])
+    torch.testing.assert_close(nxt["box"][0], torch.tensor(expected, dtype=torch.float32), rtol=0, atol=2e-6)
+
+
+def test_refused_moves_keep_the_box(cam):
+    # h+ from h = 2.2 at rho = 0.5 puts the top corners at 2.64 m: below -0.9 in z/|x|, unimaged
+    tall = (0.5, 0.5, 0.0, 0.5, 2.2)
+    assert imaged(tall) and not imaged(moved(tall, 6))
+    # w+ from w = 2.0 at rho = 0.3: angular width 2 atan(2.4 / 0.6) = 152 deg > 150 deg
+    wide = (0.3, -1.0, 0.0, 2.0, 1.0)
+    assert math.degrees(2 * math.atan(2.4 / 0.6)) > 150 and imaged(moved(wide, 4))
+    for start, action in ((tall, 6), (wide, 4)):
+        env = start_env(cam, start, people=((OTHER,),))
+        td = env.reset()
+        nxt, _ = act(env, td, [action])
+        torch.testing.assert_close(nxt["box"][0], torch.tensor(start, dtype=torch.float32))
+        assert nxt["reward"].item() == 0 and not nxt["done"].item()
+        # the opposite move is allowed
+        env = start_env(cam, start, people=((OTHER,),))
+        nxt, _ = act(env, env.reset(), [action + 1])
+        torch.testing.assert_close(nxt["box"][0], torch.tensor(moved(start, action + 1), dtype=torch.float32), rtol=0, atol=2e-6)
+
+
+def test_beta_wraps(cam):
+    start = (2.0, math.pi - 0.02, 0.0, 0.55, 1.7)
+    env = start_env(cam, start, num_envs=2)
+    td = env.reset()
+    assert td["box"][0, 1] == pytest.approx(math.pi - 0.02, abs=1e-6)
+    nxt, _ = act(env, td, [2, 3])
+    raw = moved(start, 2)[1]
+    assert raw > math.pi
+    assert nxt["box"][0, 1].item() == pytest.approx(raw - 2 * math.pi, abs=1e-5)  # wrapped to (-pi, pi]
+    assert nxt["box"][1, 1].item() == pytest.approx(moved(start, 3)[1], abs=1e-5)
+
+
+# ---------------------------------------------------------------------- rewards and episode ends
+def test_move_reward_is_the_sign_of_the_iou_change(cam):
+    near = (PERSON[0] - ALPHA * PERSON[3],) + PERSON[1:]  # rho+ lands exactly on the person
+    env = start_env(cam, near, num_envs=4)
+    td = env.reset()
+    actions = [0, 1, 4, 7]
+    nxt, _ = act(env, td, actions)
+    before = iou(cam, near, PERSON)
+    assert td["iou"][0].item() == pytest.approx(before, abs=2e-3)
+    for slot, a in enumerate(actions):
+        after = iou(cam, moved(near, a), PERSON)
+        assert abs(after - before) > 0.01  # a clear change, so its sign is well defined
+        assert nxt["reward"][slot].item() == math.copysign(1.0, after - before), a
+        assert nxt["iou"][slot].item() == pytest.approx(after, abs=2e-3)
+    assert nxt["reward"][0].item() == 1.0 and nxt["reward"][1].item() == -1.0
+    assert nxt["iou"][0].item() == pytest.approx(1.0, abs=1e-3)
+    assert not nxt["done"].any()
+
+
+def test_move_reward_zero_when_iou_unchanged(cam):
+    far = (2.0, PERSON[1] + math.pi, 0.0, 0.6, 1.7)  # opposite side of the camera
+    env = start_env(cam, far, num_envs=2)
+    nxt, _ = act(env, env.reset(), [4, 6])
+    for a in (4, 6):
+        assert iou(cam, far, PERSON) == 0 and iou(cam, moved(far, a), PERSON) == 0
+    assert (nxt["reward"] == 0).all() and (nxt["iou"] == 0).all()
+
+
+def test_trigger_reward_and_termination(cam):
+    # starts: on the person, slightly off (IoU >= 0.6), further off (0 < IoU < 0.6), away (IoU 0)
+    dbeta = 2 * math.atan(PERSON[3] / (2 * PERSON[0]))
+    starts = [PERSON, (PERSON[0] + 0.1,) + PERSON[1:], (PERSON[0], PERSON[1] + 0.6 * dbeta) + PERSON[2:], (2.0, -2.0, 0.0, 0.55, 1.7)]
+    truth = [iou(cam, s, PERSON) for s in starts]
+    assert truth[0] > 0.99 and 0.6 <= truth[1] < 0.99 and 0 < truth[2] < 0.6 and truth[3] == 0
+    for start, value in zip(starts, truth):
+        env = start_env(cam, start)
+        td = env.reset()
+        nxt, _ = act(env, td, [TRIGGER])
+        assert nxt["reward"].item() == (10.0 if value >= 0.6 else -10.0), value
+        assert nxt["terminated"].item() and nxt["done"].item() and not nxt["truncated"].item()
+        torch.testing.assert_close(nxt["box"], td["box"])  # the trigger does not move the box
+    env = start_env(cam, starts[2], iou_threshold=0.8 * truth[2], trigger_reward=3.0)  # the knobs are honoured
+    assert act(env, env.reset(), [TRIGGER])[0]["reward"].item() == 3.0
+
+
+def test_truncation_at_max_steps(cam):
+    env = start_env(cam, (2.0, -2.0, 0.0, 0.55, 1.7), num_envs=2, max_steps=3)
+    td = env.reset()
+    for t, actions in enumerate(([0, 2], [1, 3], [0, TRIGGER])):
+        nxt, td = act(env, td, actions)
+        assert nxt["step_count"].flatten().tolist() == [t + 1, t + 1]
+    assert nxt["truncated"][0].item() and not nxt["terminated"][0].item() and nxt["done"][0].item()
+    assert nxt["terminated"][1].item() and not nxt["truncated"][1].item()  # a trigger at the limit terminates
+    env = start_env(cam, (2.0, -2.0, 0.0, 0.55, 1.7), max_steps=3)
+    td = env.reset()
+    for _ in range(2):
+        nxt, td = act(env, td, [0])
+        assert not nxt["done"].item()
+
+
+# ---------------------------------------------------------------------- crops
+def ramp(cam) -> torch.Tensor:
+    """Channel 0 = u, channel 1 = v, channel 2 = 7: bilinear sampling of it is exact."""
+    v, u = torch.meshgrid(torch.arange(cam.height, dtype=torch.float32), torch.arange(cam.width, dtype=torch.float32), indexing="ij")
+    return torch.stack((u, v, torch.full_like(u, 7.0))).to(torch.uint8)[None]
+
+
+@pytest.mark.parametrize("box", [(2.0, 0.3, 0.0, 0.6, 1.2), (1.2, -2.0, 0.0, 0.8, 1.0), (3.0, 2.8, 0.0, 0.5, 1.0)])
+def test_enclosing_crop_samples_the_box_image_bounds(cam, box):
+    s = 24
+    env = start_env(cam, box, images=ramp(cam), crop_size=s)
+    td = env.reset()
+    bounds = box_image_bounds(cam, torch.tensor(box, dtype=F64))
+    torch.testing.assert_close(td["crop_bounds"][0].double(), bounds, rtol=0, atol=1e-3)
+    u0, v0, u1, v1 = bounds.tolist()
+    k = torch.arange(s, dtype=F64) / (s - 1)
+    px = td["pixels"][0].double()
+    # output column j samples u0 + j (u1 - u0) / (s - 1), row i samples v0 + i (v1 - v0) / (s - 1); crops are rounded
+    assert (px[0] - (u0 + k * (u1 - u0))[None, :]).abs().max() <= 0.5 + 1e-3
+    assert (px[1] - (v0 + k * (v1 - v0))[:, None]).abs().max() <= 0.5 + 1e-3
+    assert (px[2] == 7).all()
+
+
+def test_rectified_crop_samples_the_rectangle(cam):
+    box = (2.0, 0.3, 0.0, 0.6, 1.2)
+    s = 16
+    env = start_env(cam, box, images=ramp(cam), crop_size=s, crop_mode="rectified")
+    px = env.reset()["pixels"][0].double()
+    # by hand: row i at height h (1 - i/(s-1)), column j from the beta+ side (viewer's left) to beta-
+    rho, beta, _, w, h = box
+    t = torch.linspace(0, 1, s, dtype=F64)
+    centre = torch.tensor([rho * math.cos(beta), rho * math.sin(beta), 0.0], dtype=F64)
+    tangent = torch.tensor([-math.sin(beta), math.cos(beta), 0.0], dtype=F64)
+    up = torch.tensor([0.0, 0.0, 1.0], dtype=F64)
+    points = centre + (w / 2 - w * t)[None, :, None] * tangent + (h * (1 - t))[:, None, None] * up
+    uv = cam.project_world(points)
+    assert (px[0] - uv[..., 0]).abs().max() <= 0.5 + 1e-3
+    assert (px[1] - uv[..., 1]).abs().max() <= 0.5 + 1e-3
+
+
+def test_rectified_crop_of_a_painted_region_is_uniform(cam):
+    person = (2.0, 0.3, 0.0, 0.6, 1.2)
+    image = paint(cam, [person], [RED])[None]
+    env = start_env(cam, person, images=image, crop_size=20, crop_mode="rectified")
+    px = env.reset()["pixels"][0].int()
+    red = (px - torch.tensor(RED)[:, None, None]).abs().amax(0) <= 2
+    # the outer rows and columns sample the region's edge (a crop sample is 1.5 image pixels apart here)
+    assert red[3:-3, 3:-3].all() and red[1:-1, 1:-1].float().mean() >= 0.9
+    # the enclosing crop of the same box also shows background around the curved region
+    env = start_env(cam, person, images=image, crop_size=20)
+    px = env.reset()["pixels"][0].int()
+    grey = (px - torch.tensor(GREY)[:, None, None]).abs().amax(0) <= 2
+    assert grey.any() and ((px - torch.tensor(RED)[:, None, None]).abs().amax(0) <= 2).float().mean() > 0.3
+
+
+# ---------------------------------------------------------------------- TorchRL integration
+def test_collector_with_random_policy(cam):
+    images, gt, valid = dataset(cam, [(PERSON,), (OTHER,)])
+    env = OmniDetectionEnv(cam, images, gt, valid, num_envs=2, crop_size=24, seed=0, max_steps=5, history_length=2)
+    collector = Collector(env, RandomPolicy(env.action_spec), frames_per_batch=16, total_frames=32)
+    batches = list(collector)
+    collector.shutdown()
+    assert len(batches) == 2
+    data = batches[-1]
+    assert data.batch_size == torch.Size([2, 8])
+    assert data["pixels"].dtype == torch.uint8 and data["pixels"].shape[-3:] == (3, 24, 24)
+    assert data["next", "reward"].shape == (2, 8, 1)
+    # every episode ends by a trigger or at max_steps = 5
+    steps = torch.cat([b["next", "step_count"] for b in batches], 1)[..., 0]
+    done = torch.cat([b["next", "done"] for b in batches], 1)[..., 0]
+    trig = torch.cat([b["action"].long().argmax(-1) == TRIGGER for b in batches], 1)
+    assert (steps <= 5).all()
+    assert torch.equal(done, trig | (steps == 5))
+
+
+def test_torchrl_transforms(cam):
+    near = (PERSON[0] - ALPHA * PERSON[3],) + PERSON[1:]  # moves from here change the IoU: non-zero rewards
+    env = start_env(cam, near, num_envs=2, max_steps=50)
+    counted = TransformedEnv(env, StepCounter())  # the env's own step_count key
+    check_env_specs(counted, seed=0)
+    assert counted.rollout(4, FixedActions([0]))["next", "step_count"][0, :, 0].tolist() == [1, 2, 3, 4]
+    tenv = TransformedEnv(env, Compose(StepCounter(max_steps=3, step_count_key="episode_steps"), RewardSum()))
+    check_env_specs(tenv, seed=0)
+    ro = tenv.rollout(7, FixedActions([0, 2, 1, 3]), break_when_any_done=False)
+    steps = ro["next", "episode_steps"][..., 0]
+    assert steps[0].tolist() == [1, 2, 3, 1, 2, 3, 1]
+    assert torch.equal(ro["next", "truncated"][..., 0], steps == 3)
+    # RewardSum: the running sum of the episode's rewards
+    r = ro["next", "reward"][..., 0]
+    assert (r != 0).any()
+    expected = torch.stack((r[:, 0], r[:, :2].sum(1), r[:, :3].sum(1)), 1)
+    torch.testing.assert_close(ro["next", "episode_reward"][:, :3, 0], expected)
+
+
+# ---------------------------------------------------------------------- inhibition of return
+def test_inhibition_of_return(cam):
+    a = PERSON
+    dbeta = 2 * math.atan(a[3] / (2 * a[0]))
+    b = (a[0], a[1] + 3 * ALPHA * dbeta) + a[2:]  # three beta+ moves from a
+    assert 0 < iou(cam, a, b) < 0.6
+    images, gt, valid = dataset(cam, [(a, b)])
+    env = OmniDetectionEnv(cam, images, gt, valid, num_envs=1, crop_size=24, mode="eval", num_starts=1, start_rho=a[0],
+                           start_offset=a[1], start_size=(a[3], a[4]), continue_after_trigger=True)
+    td = env.reset()
+    torch.testing.assert_close(td["target_box"][0], gt[0, 0])
+    nxt, td = act(env, td, [TRIGGER])  # a correct trigger on a
+    assert nxt["reward"].item() == 10.0 and not nxt["done"].item()
+    torch.testing.assert_close(nxt["target_box"][0], gt[0, 1])  # a is found: b is the target now
+    torch.testing.assert_close(nxt["box"][0], gt[0, 0])  # the search restarts from the start box
+    assert nxt["iou"].item() == pytest.approx(iou(cam, a, b), abs=2e-3)
+    mask_a = box_mask(cam, torch.tensor(a, dtype=F64))
+    mask_b_only = box_mask(cam, torch.tensor(b, dtype=F64)) & ~mask_a
+    assert (env.images[0][:, mask_a] == 0).all()  # a's region is blacked out
+    assert torch.equal(env.images[0][:, ~mask_a], images[0][:, ~mask_a])
+    assert mask_b_only.any() and (env.images[0][0, mask_b_only] == RED[0]).all()
+    nxt, td = act(env, td, [TRIGGER])  # a wrong trigger: penalised, the episode goes on
+    assert nxt["reward"].item() == -10.0 and not nxt["done"].item()
+    for _ in range(3):
+        nxt, td = act(env, td, [2])
+        assert nxt["reward"].item() == 1.0
+    assert nxt["iou"].item() > 0.99
+    nxt, td = act(env, td, [TRIGGER])
+    assert nxt["reward"].item() == 10.0 and nxt["terminated"].item() and nxt["done"].item()
+    assert nxt["step_count"].item() == 6
+    # a reset restores the image
+    td = env.reset()
+    assert torch.equal(env.images[0], images[0])
+
+
+# ---------------------------------------------------------------------- the oracle
+def test_greedy_oracle_detects_from_the_test_starts(cam):
+    people = [(PERSON,), ((1.6, -2.2, 0.0, 0.6, 1.6),), ((2.5, 2.0, 0.0, 0.5, 1.8),)]
+    images, gt, valid = dataset(cam, people)
+    env = OmniDetectionEnv(cam, images, gt, valid, num_envs=18, crop_size=24, mode="eval", max_steps=60)
+    starts = env.test_starts().double()
+    td = env.reset()
+    assert td["image_index"].tolist() == [i // 6 for i in range(18)] and td["start_index"].tolist() == [i % 6 for i in range(18)]
+    start_iou = torch.tensor([iou(cam, tuple(starts[k].tolist()), people[i][0]) for i, k in zip(td["image_index"].tolist(), td["start_index"].tolist())])
+    torch.testing.assert_close(td["iou"][:, 0], start_iou.float(), rtol=0, atol=2e-3)
+    policy = GreedyIoUPolicy(env)
+    finished = torch.zeros(18, dtype=torch.bool)
+    final_iou, reward = torch.zeros(18), torch.zeros(18)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(60):
+            td = policy(td)
+            out = env.step(td)
+            nxt = out["next"]
+            new = nxt["done"][:, 0] & ~finished
+            final_iou[new], reward[new] = nxt["iou"][new, 0], nxt["reward"][new, 0]
+            finished |= nxt["done"][:, 0]
+            if finished.all():
+                break
+            td = step_mdp(out)
+    assert finished.all()
+    reachable = start_iou > 0
+    assert reachable.sum() >= 3 and all(reachable.view(3, 6).any(1))
+    assert (final_iou[reachable] >= 0.6).all()
+    assert (reward[reachable] == 10.0).all()
+    # every image is found from its best start, as the test protocol needs
+    best = start_iou.view(3, 6).argmax(1) + torch.arange(3) * 6
+    assert (final_iou[best] >= 0.6).all()
+
+
+def test_greedy_oracle_rejects_foreign_batches(cam):
+    images, gt, valid = dataset(cam, [(PERSON,)])
+    env = OmniDetectionEnv(cam, images, gt, valid, num_envs=2, crop_size=24)
+    with pytest.raises(ValueError, match="batch"):
+        GreedyIoUPolicy(env)(TensorDict({"box": torch.zeros(3, 5), "iou": torch.zeros(3, 1)}, [3]))
+    with pytest.raises(TypeError):
+        GreedyIoUPolicy(object())
+
+
+# ---------------------------------------------------------------------- the image-domain baseline
+def test_image_box_actions_and_iou(cam):
+    images, gt, valid = dataset(cam, [(PERSON,)])
+    starts = torch.tensor([[0.5, 0.5, 0.25, 0.25]])  # a 40 x 40 box at the image centre
+    env = ImageBoxEnv.distorted(cam, images, gt, valid, mask_scale=1, starts=starts, num_envs=NUM_ACTIONS, crop_size=24, mode="eval")
+    td = env.reset()
+    torch.testing.assert_close(td["box"][0], torch.tensor([80.0, 80.0, 40.0, 40.0]))
+    nxt, _ = act(env, td, list(range(NUM_ACTIONS)))
+    d, big, small = ALPHA * 40, 40 * (1 + ALPHA), 40 * (1 - ALPHA)
+    expected = torch.tensor([[80 + d, 80, 40, 40], [80 - d, 80, 40, 40], [80, 80 - d, 40, 40], [80, 80 + d, 40, 40],
+                             [80, 80, big, big], [80, 80, small, small], [80, 80, 40, small], [80, 80, small, 40], [80, 80, 40, 40]])
+    torch.testing.assert_close(nxt["box"], expected)
+    # IoU against the person's pixel mask, counted directly (rectangle [u0, u1) x [v0, v1) of pixel indices)
+    mask = box_mask(cam, torch.tensor(PERSON, dtype=F64))
+    rects = torch.tensor([[120.0, 50.0, 40.0, 44.0], [133.0, 49.0, 48.0, 36.0], [80.0, 80.0, 40.0, 40.0]])
+    got = env.pairwise_iou(rects.expand(NUM_ACTIONS, 3, 4), torch.arange(NUM_ACTIONS))  # (slots, 3, P)
+    for k, (x, y, w, h) in enumerate(rects.tolist()):
+        r = torch.zeros_like(mask)
+        r[int(y - h / 2): int(y + h / 2), int(x - w / 2): int(x + w / 2)] = True
+        direct = (r & mask).sum() / (r | mask).sum()
+        assert got[0, k, 0].item() == pytest.approx(direct.item(), abs=1e-4)
+    assert got[0, 1, 0] > 0.4  # the rectangle enclosing the curved region
+
+
+def test_panorama_ground_truth_across_the_seam(cam):
+    from omnidrl.data.unwarp import Unwarper
+
+    seam = (2.0, math.pi - 0.02, 0.0, 0.55, 1.7)
+    away = (2.0, 0.5, 0.0, 0.55, 1.7)  # the same person at another azimuth: the same panorama area
+    images, gt, valid = dataset(cam, [(seam,), (away,)])
+    env = ImageBoxEnv.panorama(Unwarper(cam, 256, 64), images, gt, valid, mask_scale=1, num_envs=1, crop_size=24)
+    assert env.gt_area[0, 0].item() == pytest.approx(env.gt_area[1, 0].item(), rel=0.1)

@@ -1,0 +1,194 @@
+"""Tests of the test protocol (omnidrl.evaluation): the sequential reading of runs and the paper's
+metrics on hand-built records, start selection, batched runs and the oracle end to end."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict.nn import TensorDictModuleBase
+
+from omnidrl.camera import UnifiedCamera, look_down_pose
+from omnidrl.envs import NUM_ACTIONS, TRIGGER, OmniDetectionEnv
+from omnidrl.envs.oracle import GreedyIoUPolicy
+from omnidrl.evaluation import RunRecords, detection_metrics, evaluate, format_paper_table, run_pairs, select_pairs
+from omnidrl.geometry import box_iou, box_mask
+
+F64 = torch.float64
+PEOPLE = [(2.0, 0.5, 0.0, 0.55, 1.7), (1.6, -2.2, 0.0, 0.6, 1.6), (2.5, 2.0, 0.0, 0.5, 1.8)]
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Small batches on a loaded 2-core machine run faster on one intra-op thread."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def records(rows) -> RunRecords:
+    """RunRecords from rows (image, start, triggered, steps, iou, (rho, beta), (target rho, target beta))."""
+    col = list(zip(*rows))
+    box = torch.tensor([[r, b, 0.0, 0.5, 1.7] for r, b in col[5]])
+    target = torch.tensor([[r, b, 0.0, 0.5, 1.7] for r, b in col[6]])
+    return RunRecords(
+        image_index=torch.tensor(col[0]), start_index=torch.tensor(col[1]), score=torch.zeros(len(rows)),
+        triggered=torch.tensor(col[2]), steps=torch.tensor(col[3]), iou=torch.tensor(col[4]),
+        box=box, target_box=target, confidence=torch.full((len(rows),), math.nan),
+    )
+
+
+# rows in scrambled order; rank is the order in which each image's runs are read
+ROWS = [
+    # image 1: its only run triggers badly
+    ((1, 0, True, 8, 0.4, (1.0, 0.2), (1.3, 0.25)), 0),
+    # image 0: rank 0 runs out of steps, rank 1 triggers (the detection), rank 2 would trigger too
+    ((0, 4, True, 5, 0.9, (2.0, 0.5), (2.0, 0.5)), 2),
+    ((0, 2, True, 12, 0.7, (2.1, 3.1), (2.0, -3.1)), 1),
+    ((0, 3, False, 100, 0.1, (2.0, 1.0), (2.0, 0.5)), 0),
+    # image 2: nothing triggers
+    ((2, 1, False, 100, 0.0, (1.0, 0.0), (2.0, 2.0)), 1),
+    ((2, 5, False, 100, 0.2, (1.0, 0.0), (2.0, 2.0)), 0),
+    # image 3 has no run at all
+]
+
+
+def test_detection_metrics_by_hand():
+    recs = records([r for r, _ in ROWS])
+    rank = torch.tensor([k for _, k in ROWS])
+    m = detection_metrics(recs, rank, num_images=4, iou_threshold=0.6)
+    # steps per image: 100 + 12 (stops at the first trigger), 8, 100 + 100, 0 (no run)
+    assert m["avg_steps"] == pytest.approx((112 + 8 + 200 + 0) / 4)
+    assert m["images"] == 4 and m["detections"] == 2
+    assert m["avg_iou"] == pytest.approx((0.7 + 0.4) / 2)
+    assert m["correct_pct"] == pytest.approx(25.0)  # only image 0's detection has IoU >= 0.6
+    # position errors of the two detections: rho 0.1 and -0.3; beta 3.1 - (-3.1) wraps to 6.2 - 2 pi, and -0.05
+    e_rho = [0.1, -0.3]
+    e_beta = [6.2 - 2 * math.pi, -0.05]
+    assert m["rmse_rho"] == pytest.approx(math.sqrt(sum(e * e for e in e_rho) / 2), abs=1e-6)
+    assert m["std_rho"] == pytest.approx(0.2, abs=1e-6)  # population std around the mean -0.1
+    assert m["rmse_beta"] == pytest.approx(math.sqrt(sum(e * e for e in e_beta) / 2), abs=1e-6)
+    assert m["std_beta"] == pytest.approx(abs(e_beta[0] - e_beta[1]) / 2, abs=1e-6)
+    # tau moves the correct percentage only
+    m2 = detection_metrics(recs, rank, num_images=4, iou_threshold=0.3)
+    assert m2["correct_pct"] == pytest.approx(50.0) and m2["avg_iou"] == m["avg_iou"]
+
+
+def test_detection_metrics_edge_cases():
+    recs = records([((0, 0, False, 100, 0.1, (1.0, 0.0), (2.0, 0.0))), ((1, 0, False, 40, 0.0, (1.0, 0.0), (2.0, 0.0)))])
+    m = detection_metrics(recs, torch.tensor([0, 0]), num_images=2)
+    assert m["detections"] == 0 and m["correct_pct"] == 0 and m["avg_iou"] == 0 and m["avg_steps"] == 70
+    assert all(math.isnan(m[k]) for k in ("rmse_rho", "rmse_beta", "std_rho", "std_beta"))
+    m = detection_metrics(recs, torch.tensor([0, 0]), num_images=2, world_boxes=False)
+    assert "rmse_rho" not in m and "std_beta" not in m
+
+
+def test_select_pairs_threshold():
+    scores = torch.tensor([[0.2, 0.9, 0.5, 0.1], [0.1, 0.2, 0.3, 0.4], [0.6, 0.6, 0.0, 0.7]])
+    pairs, rank = select_pairs(scores, 0.5)
+    # image 0: 0.9 then 0.5 (the threshold is inclusive); image 1: none reaches it, the best runs alone;
+    # image 2: 0.7, then the tie 0.6 / 0.6 in start order
+    assert pairs.tolist() == [[0, 1], [0, 2], [1, 3], [2, 3], [2, 0], [2, 1]]
+    assert rank.tolist() == [0, 1, 0, 0, 1, 2]
+    pairs, rank = select_pairs(scores, 0.95)
+    assert pairs.tolist() == [[0, 1], [1, 3], [2, 3]] and rank.tolist() == [0, 0, 0]
+    pairs, rank = select_pairs(scores, 0.0)
+    assert len(pairs) == 12 and pairs[:4, 1].tolist() == [1, 2, 0, 3]
+
+
+def test_select_pairs_without_threshold_runs_all_starts():
+    pairs, rank = select_pairs(torch.zeros(2, 3), None)
+    assert pairs.tolist() == [[0, 0], [0, 1], [0, 2], [1, 0], [1, 1], [1, 2]] and rank.tolist() == [0, 1, 2, 0, 1, 2]
+
+
+@pytest.mark.xfail(
+    reason="select_pairs documents 'with select_threshold None every start runs, in start order' but still "
+    "orders the starts by score (only equal scores, as evaluate() passes without a scorer, give start order)",
+    strict=True,
+)
+def test_select_pairs_without_threshold_keeps_start_order():
+    pairs, _ = select_pairs(torch.tensor([[0.1, 0.9, 0.5]]), None)
+    assert pairs.tolist() == [[0, 0], [0, 1], [0, 2]]
+
+
+# ---------------------------------------------------------------------- batched runs and the oracle
+@pytest.fixture(scope="module")
+def cam():
+    return UnifiedCamera.from_opencv([[60, 0, 80], [0, 60, 80], [0, 0, 1]], [0, 0, 0, 0], 0.9, (160, 160), look_down_pose(1.3))
+
+
+def eval_env(cam, num_envs, **kwargs):
+    images = torch.full((len(PEOPLE), 3, 160, 160), 60, dtype=torch.uint8)
+    for i, box in enumerate(PEOPLE):
+        images[i, 0][box_mask(cam, torch.tensor(box, dtype=F64))] = 220
+    gt = torch.tensor(PEOPLE)[:, None, :]
+    return OmniDetectionEnv(cam, images, gt, torch.ones(len(PEOPLE), 1, dtype=torch.bool), num_envs=num_envs,
+                            crop_size=24, mode="eval", **kwargs)
+
+
+class TriggerAfterStartIndex(TensorDictModuleBase):
+    """Moves (rho+) until it has taken start_index actions, then triggers: each run lasts start_index + 1 steps."""
+
+    in_keys = ["step_count", "start_index"]
+    out_keys = ["action", "action_value"]
+
+    def forward(self, td):
+        trigger = td["step_count"][:, 0] >= td["start_index"]
+        action = torch.where(trigger, TRIGGER, 0)
+        td.set("action", torch.nn.functional.one_hot(action, NUM_ACTIONS))
+        td.set("action_value", torch.nn.functional.one_hot(action, NUM_ACTIONS).float() * 0.5)
+        return td
+
+
+@pytest.mark.parametrize("num_envs", [4, 32])  # fewer slots than runs (slots are recycled), and spare slots
+def test_run_pairs_bookkeeping(cam, num_envs):
+    env = eval_env(cam, num_envs)
+    pairs = torch.tensor([[i, k] for i in range(3) for k in range(6)])[torch.randperm(18, generator=torch.Generator().manual_seed(0))]
+    out = run_pairs(env, TriggerAfterStartIndex(), pairs)
+    assert out["triggered"].all()
+    assert torch.equal(out["steps"], pairs[:, 1] + 1)
+    torch.testing.assert_close(out["target_box"], torch.tensor(PEOPLE)[pairs[:, 0]])  # one person per image
+    assert (out["confidence"] == 0.5).all()
+    # the final boxes: the start moved outwards start_index times by 0.2 w (w = 1.6 m)
+    torch.testing.assert_close(out["box"][:, 0], 1.0 + 0.32 * pairs[:, 1].float(), rtol=0, atol=1e-5)
+
+
+def test_evaluate_with_the_oracle(cam):
+    env = eval_env(cam, num_envs=8, max_steps=60)
+    scorer = lambda td: td["iou"].reshape(-1)  # noqa: E731 - the oracle's classifier: the true IoU
+    metrics, recs = evaluate(env, GreedyIoUPolicy(env), scorer, select_threshold=1e-6, progress=False)
+    # the first run of each image starts from the start box that truly overlaps its person most
+    starts = env.test_starts().double()
+    truth = torch.stack([box_iou(cam, starts, torch.tensor(p, dtype=F64)) for p in PEOPLE])  # (3, 6)
+    first = [int(recs.start_index[(recs.image_index == i)][0]) for i in range(3)]
+    assert first == truth.argmax(1).tolist()
+    assert len(recs.image_index) == int((truth > 0).sum())  # every overlapping start is selected
+    assert metrics["images"] == 3 and metrics["detections"] == 3
+    assert metrics["correct_pct"] == 100.0 and 0.6 <= metrics["avg_iou"] <= 1.0
+    assert metrics["rmse_rho"] < 0.4 and metrics["rmse_beta"] < 0.1
+    steps = torch.stack([recs.steps[recs.image_index == i][0] for i in range(3)]).float()
+    assert metrics["avg_steps"] == pytest.approx(steps.mean().item())  # each search stops at its first run's trigger
+    assert 1 <= metrics["avg_steps"] <= 60
+    assert metrics["detections_per_s"] > 0 and metrics["net_evals_per_image"] >= metrics["avg_steps"]
+    # without a scorer all six starts run, in start order
+    metrics, recs = evaluate(env, GreedyIoUPolicy(env), None, progress=False)
+    assert recs.start_index.tolist() == list(range(6)) * 3
+    assert 0 <= metrics["correct_pct"] <= 100
+
+
+def test_evaluate_needs_an_eval_env(cam):
+    images = torch.zeros(1, 3, 160, 160, dtype=torch.uint8)
+    env = OmniDetectionEnv(cam, images, torch.tensor([[PEOPLE[0]]]), torch.ones(1, 1, dtype=torch.bool), num_envs=2, crop_size=24)
+    with pytest.raises(ValueError, match="eval"):
+        evaluate(env, GreedyIoUPolicy(env), progress=False)
+
+
+def test_format_paper_table():
+    table = format_paper_table({"ours": {"avg_steps": 21.391, "avg_iou": 0.7181, "correct_pct": 86.54, "train_steps": 936000.0},
+                                "baseline": {"avg_steps": 28.46, "avg_iou": math.nan, "correct_pct": 77.2}})
+    lines = table.splitlines()
+    assert lines[0] == "| method | avg steps | avg IoU | correct % | training steps |"
+    assert lines[2] == "| ours | 21.39 | 0.718 | 86.5 | 9.36e+05 |"
+    assert lines[3] == "| baseline | 28.46 | – | 77.2 | – |"
