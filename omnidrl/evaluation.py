@@ -86,7 +86,10 @@ def select_pairs(scores: Tensor, select_threshold: float | None) -> tuple[Tensor
     With ``select_threshold`` None every start runs, in start order.
     """
     m, k = scores.shape
-    order = torch.argsort(-scores, dim=1, stable=True)  # (M, K) best first
+    if select_threshold is None:
+        order = torch.arange(k).expand(m, k)
+    else:
+        order = torch.argsort(-scores, dim=1, stable=True)  # (M, K) best first
     ranked = torch.gather(scores, 1, order)
     if select_threshold is None:
         keep = torch.ones_like(ranked, dtype=torch.bool)

@@ -8,7 +8,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torchrl.objectives import LossModule
 
-__all__ = ["ClassificationLoss", "pedestrian_labels"]
+__all__ = ["ClassificationLoss", "ExpertMarginLoss", "pedestrian_labels"]
 
 
 def pedestrian_labels(person_coverage: torch.Tensor, threshold: float = 0.5) -> torch.Tensor:
@@ -58,3 +58,42 @@ class ClassificationLoss(LossModule):
             {"loss_classification": loss, "accuracy": acc, "positive_fraction": labels.to(logits.dtype).mean()},
             batch_size=[],
         )
+
+
+class ExpertMarginLoss(LossModule):
+    """DQfD's large-margin loss on transitions labelled with an expert's action.
+
+    ``J = E[ max_a (Q(s, a) + margin · [a ≠ a_E]) − Q(s, a_E) ]`` (Hester et al., 2018): it
+    pushes the expert's action above every other by at least ``margin``. Added to the
+    Double-DQN loss it turns the oracle's labels (``expert_action``, written during
+    collection by :class:`~omnidrl.envs.oracle.GreedyIoUPolicy`) into a fast learning
+    signal, while the TD loss keeps the Q-values consistent with the rewards.
+
+    Args:
+        value_network: a module writing ``action_value`` (e.g. the QValueActor).
+        margin: the margin (DQfD uses 0.8).
+        expert_key: the one-hot expert action entry.
+
+    ``forward(batch)`` returns ``loss_margin`` and ``expert_agreement`` (the fraction of
+    samples whose greedy action is the expert's); the input is not modified.
+    """
+
+    def __init__(self, value_network: TensorDictModule, margin: float = 0.8, expert_key: str = "expert_action") -> None:
+        super().__init__()
+        if margin < 0:
+            raise ValueError(f"margin must be >= 0, got {margin}")
+        self.value_network = value_network
+        self.margin = margin
+        self.expert_key = expert_key
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        if self.expert_key not in tensordict.keys():
+            raise KeyError(f"ExpertMarginLoss needs '{self.expert_key}' in the batch (collect with an expert labeller)")
+        q = self.value_network(tensordict.select(*self.value_network.in_keys).copy()).get("action_value")
+        expert = tensordict.get(self.expert_key).to(torch.float32)
+        q_expert = (q * expert).sum(-1)
+        augmented = q + self.margin * (1 - expert)
+        loss = (augmented.max(-1).values - q_expert).mean()
+        with torch.no_grad():
+            agree = (q.argmax(-1) == expert.argmax(-1)).to(q.dtype).mean()
+        return TensorDict({"loss_margin": loss, "expert_agreement": agree}, batch_size=[])

@@ -40,7 +40,7 @@ __all__ = [
     "make_actor",
     "make_classifier",
     "make_exploration",
-    "make_guided_exploration",
+    "make_expert_modules",
     "make_dqn_loss",
     "make_replay_buffer",
     "REPLAY_KEYS",
@@ -86,6 +86,7 @@ class Preset:
     demo_frames: int = 0  # oracle transitions put in the buffer before training
     guided: tuple[float, float] = (0.0, 0.0)  # guided exploration: P(oracle's positive action), annealed over
     guided_frames: int = 50_000  # frames
+    expert_margin: float = 0.0  # weight of DQfD's large-margin loss on the oracle's labels (0: off)
     cls_mode: str = "alternate"  # "alternate" (the paper) or "sum"
     cls_weight: float = 1.0
     eval_every: int = 0  # frames between evaluations on a test subset (0: only at the end)
@@ -108,8 +109,8 @@ PRESETS: dict[str, Preset] = {
         demo_frames=16, eval_images=2, checkpoint_every=48,
     ),
     # the CPU default: at most 30 minutes on a 2-core machine (one core per run)
-    "quick": Preset(name="quick", total_frames=100_000, updates_per_batch=8, lr=2.5e-4, buffer_size=40_000,
-                    anneal_frames=50_000, demo_frames=5_000, guided=(0.5, 0.05)),
+    "quick": Preset(name="quick", total_frames=80_000, updates_per_batch=12, lr=2.5e-4, buffer_size=40_000,
+                    anneal_frames=50_000, demo_frames=5_000, guided=(0.5, 0.05), expert_margin=2.0),
     # the paper's scale, for a GPU: 224x224 crops, about 1e6 steps, C = 15000, lr 1e-4
     "paper": Preset(
         name="paper", crop_size=224, num_envs=32, total_frames=1_000_000, frames_per_batch=128, updates_per_batch=32,
@@ -223,23 +224,32 @@ def make_exploration(preset: Preset, env: BoxSearchEnv) -> torch.nn.Module:
     raise ValueError(f"exploration must be 'boltzmann' or 'egreedy', got {preset.exploration!r}")
 
 
-def make_guided_exploration(preset: Preset, env: BoxSearchEnv) -> GuidedExploration | None:
-    """Caicedo & Lazebnik's guided exploration with the oracle's positive actions (None when off)."""
+def make_expert_modules(preset: Preset, env: BoxSearchEnv) -> list[torch.nn.Module]:
+    """The policy's expert part: the oracle labelling each step (``expert_action``,
+    ``expert_value``) and, when on, guided exploration acting on those labels.
+
+    Empty when the preset uses neither guided exploration nor the expert margin loss.
+    """
     p0, p1 = preset.guided
-    if p0 <= 0 and p1 <= 0:
-        return None
-    return GuidedExploration(GreedyIoUPolicy(env, mode="positive", generator=env.rng), p0, p1, preset.guided_frames)
+    guided = p0 > 0 or p1 > 0
+    if not guided and preset.expert_margin <= 0:
+        return []
+    labeller = GreedyIoUPolicy(env, action_key="expert_action", value_key="expert_value")
+    if not guided:
+        return [labeller]
+    return [labeller, GuidedExploration(p0, p1, preset.guided_frames, iou_threshold=env.iou_threshold, generator=env.rng)]
 
 
 def make_dqn_loss(actor: QValueActor, preset: Preset) -> tuple[DQNLoss, HardUpdate]:
     """TorchRL's Double-DQN loss (delayed target) and its hard target updater (every C updates)."""
     loss = DQNLoss(actor, loss_function="l2", delay_value=True, double_dqn=True, action_space="one-hot")
     loss.make_value_estimator(gamma=preset.gamma)
-    updater = HardUpdate(loss, value_network_update_interval=preset.target_update)
+    # TorchRL's HardUpdate copies once its counter passes the interval, i.e. every interval + 1 steps
+    updater = HardUpdate(loss, value_network_update_interval=max(preset.target_update - 1, 1))
     return loss, updater
 
 
-REPLAY_KEYS = ("pixels", "action_history", "box_features", "person_coverage", "action", "iou")
+REPLAY_KEYS = ("pixels", "action_history", "box_features", "person_coverage", "action", "expert_action", "iou")
 
 
 def replay_view(data: TensorDictBase) -> TensorDictBase:

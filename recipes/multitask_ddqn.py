@@ -26,7 +26,7 @@ from omnidrl.data import get_dataset
 from omnidrl.envs.oracle import GreedyIoUPolicy
 from omnidrl.evaluation import evaluate, format_paper_table
 from omnidrl.logging import RerunLogger
-from omnidrl.objectives import ClassificationLoss
+from omnidrl.objectives import ClassificationLoss, ExpertMarginLoss
 from omnidrl.training import (
     PRESETS,
     EnvFactory,
@@ -40,7 +40,7 @@ from omnidrl.training import (
     make_dqn_loss,
     make_env,
     make_exploration,
-    make_guided_exploration,
+    make_expert_modules,
     make_network,
     make_replay_buffer,
     replay_view,
@@ -61,12 +61,14 @@ def parse_args(argv, network: str, env_kind: str) -> argparse.Namespace:
     p.add_argument("--device", default="cpu")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     p.add_argument("--workers", type=int, default=1, help="collector processes (TorchRL multi-process collectors)")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (0: torch's choice); small batched ops "
+                   "run far faster on one thread, so run one training per core instead")
     p.add_argument("--network", default=network, choices=("multitask", "dqn"))
     p.add_argument("--env", default=env_kind, choices=("omni", "image", "panorama"), dest="env_kind")
     p.add_argument("--unwarp", action="store_const", const="panorama", dest="env_kind", help="same as --env panorama")
     p.add_argument("--demos", type=int, default=None, help="oracle demonstration frames to seed the buffer (preset default)")
     p.add_argument("--guided", type=float, default=None, help="initial probability of guided (oracle) exploration")
+    p.add_argument("--margin", type=float, default=None, help="weight of the expert margin loss (0: off)")
     p.add_argument("--frames", type=int, default=None, help="override the preset's total frames")
     p.add_argument("--eval-images", type=int, default=0, help="final evaluation on the first N test images (0: all)")
     p.add_argument("--rerun-spawn", action="store_true", help="also open the Rerun viewer")
@@ -78,14 +80,16 @@ def parse_args(argv, network: str, env_kind: str) -> argparse.Namespace:
 
 def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recipe: str = "multitask_ddqn") -> dict:
     args = parse_args(argv, network, env_kind)
+    if args.threads < 0:
+        sys.exit(f"--threads must be >= 0, got {args.threads}")
     if args.threads:
         torch.set_num_threads(args.threads)
-    overrides = {k: v for k, v in (("demo_frames", args.demos), ("total_frames", args.frames)) if v is not None}
+    overrides = {k: v for k, v in (("demo_frames", args.demos), ("total_frames", args.frames), ("expert_margin", args.margin)) if v is not None}
     if args.guided is not None:
         overrides["guided"] = (args.guided, min(args.guided, PRESETS[args.preset].guided[1]))
     preset = get_preset(args.preset, **overrides)
-    if args.workers > 1 and max(preset.guided) > 0:
-        sys.exit("--workers > 1 needs guided exploration off (--guided 0): the oracle reads the env in this process")
+    if args.workers > 1 and (max(preset.guided) > 0 or preset.expert_margin > 0):
+        sys.exit("--workers > 1 needs the expert off (--guided 0 --margin 0): the oracle reads the env in this process")
     if args.env_kind == "panorama":
         recipe = f"{recipe}-unwarp"
     run_dir = Path(args.out or f"logs/{recipe}-{preset.name}-s{args.seed}")
@@ -110,11 +114,14 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
     net = make_network(args.network, env, preset).to(args.device)
     actor = make_actor(net, env)
     exploration = make_exploration(preset, env)
-    guided = make_guided_exploration(preset, env)  # oracle-guided actions, Caicedo & Lazebnik's trick
-    policy = TensorDictSequential(actor, exploration, *([guided] if guided is not None else []))
+    # optional expert: the oracle labels every step, and guides some exploratory actions (Caicedo & Lazebnik)
+    expert = make_expert_modules(preset, env)
+    guided = expert[1] if len(expert) > 1 else None
+    policy = TensorDictSequential(actor, exploration, *expert)
     dqn_loss, target_updater = make_dqn_loss(actor, preset)
     classifier = make_classifier(net) if args.network == "multitask" else None
     cls_loss = ClassificationLoss(classifier) if classifier is not None else None
+    margin_loss = ExpertMarginLoss(actor) if preset.expert_margin > 0 else None
     optim = torch.optim.Adam(net.parameters(), lr=preset.lr)
     buffer = make_replay_buffer(preset, scratch_dir=run_dir / "replay")
 
@@ -151,6 +158,7 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
         oracle = GreedyIoUPolicy(env)
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             demos = env.rollout(preset.demo_frames // env.num_envs + 1, oracle, break_when_any_done=False)
+        demos.set("expert_action", demos.get("action"))
         buffer.extend(replay_view(demos.reshape(-1))[: preset.demo_frames])
 
     def update(batch) -> dict:
@@ -158,6 +166,10 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
         out = {}
         loss_td = dqn_loss(batch)
         loss = loss_td["loss"]
+        if margin_loss is not None:
+            m = margin_loss(batch)
+            loss = loss + preset.expert_margin * m["loss_margin"]
+            out["margin_loss"], out["expert_agreement"] = m["loss_margin"].item(), m["expert_agreement"].item()
         if cls_loss is not None and preset.cls_mode == "sum":
             c = cls_loss(batch)
             loss = loss + preset.cls_weight * c["loss_classification"]
@@ -204,7 +216,7 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
                 break
             frames += data.numel()
             bar.update(data.numel())
-            if args.workers == 1:
+            if args.workers == 1 and args.env_kind == "omni":  # the logger draws world boxes
                 log_collected(logger, env, data if data.ndim == 2 else data.unsqueeze(0), frames)
             buffer.extend(replay_view(data.reshape(-1)))
             exploration.step(data.numel())

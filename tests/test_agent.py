@@ -270,11 +270,6 @@ def test_target_network_frozen_between_hard_updates(env, batch):
     assert frozen[0] and frozen[1] and not equal[0] and not equal[1]
 
 
-@pytest.mark.xfail(
-    reason="training.make_dqn_loss hands C to torchrl's HardUpdate, whose counter runs 0..C before copying: "
-    "the target is copied after update C + 1 (then every C + 1 updates), not after update C",
-    strict=True,
-)
 def test_target_network_equals_online_after_the_c_th_update(env, batch):
     equal, _ = run_updates(env, batch, c=3, updates=6)
     assert equal == [False, False, True, False, False, True]

@@ -177,11 +177,6 @@ def test_bad_inputs_raise(cam):
         OmniDetectionEnv(cam, images, gt, valid, mode="test")
 
 
-@pytest.mark.xfail(
-    reason="OmniDetectionEnv.__init__ writes its padding box into gt_boxes[~gt_valid] before the base class checks "
-    "the shape, so gt_boxes (M, P, 4) raises a RuntimeError (shape mismatch) instead of the ValueError naming gt_boxes",
-    strict=True,
-)
 def test_wrong_box_dimension_raises_a_clear_error(cam):
     images, gt, valid = dataset(cam, [(PERSON,)])
     with pytest.raises(ValueError, match="gt_boxes"):

@@ -103,11 +103,6 @@ def test_select_pairs_without_threshold_runs_all_starts():
     assert pairs.tolist() == [[0, 0], [0, 1], [0, 2], [1, 0], [1, 1], [1, 2]] and rank.tolist() == [0, 1, 2, 0, 1, 2]
 
 
-@pytest.mark.xfail(
-    reason="select_pairs documents 'with select_threshold None every start runs, in start order' but still "
-    "orders the starts by score (only equal scores, as evaluate() passes without a scorer, give start order)",
-    strict=True,
-)
 def test_select_pairs_without_threshold_keeps_start_order():
     pairs, _ = select_pairs(torch.tensor([[0.1, 0.9, 0.5]]), None)
     assert pairs.tolist() == [[0, 0], [0, 1], [0, 2]]
@@ -167,9 +162,22 @@ def test_evaluate_with_the_oracle(cam):
     assert len(recs.image_index) == int((truth > 0).sum())  # every overlapping start is selected
     assert metrics["images"] == 3 and metrics["detections"] == 3
     assert metrics["correct_pct"] == 100.0 and 0.6 <= metrics["avg_iou"] <= 1.0
-    assert metrics["rmse_rho"] < 0.4 and metrics["rmse_beta"] < 0.1
-    steps = torch.stack([recs.steps[recs.image_index == i][0] for i in range(3)]).float()
-    assert metrics["avg_steps"] == pytest.approx(steps.mean().item())  # each search stops at its first run's trigger
+    # each search stops at its first run's trigger: that run is the detection
+    first_run = torch.stack([torch.nonzero(recs.image_index == i)[0, 0] for i in range(3)])
+    assert recs.triggered[first_run].all()
+    assert metrics["avg_steps"] == pytest.approx(recs.steps[first_run].float().mean().item())
+    assert metrics["avg_iou"] == pytest.approx(recs.iou[first_run].mean().item())
+    # position errors against the ground truth, by hand
+    det, truth_box = recs.box[first_run].double(), torch.tensor(PEOPLE, dtype=F64)
+    torch.testing.assert_close(recs.target_box[first_run].double(), truth_box)
+    e_rho = det[:, 0] - truth_box[:, 0]
+    e_beta = torch.remainder(det[:, 1] - truth_box[:, 1] + math.pi, 2 * math.pi) - math.pi
+    assert metrics["rmse_rho"] == pytest.approx(e_rho.pow(2).mean().sqrt().item(), abs=1e-6)
+    assert metrics["std_rho"] == pytest.approx(e_rho.std(unbiased=False).item(), abs=1e-6)
+    assert metrics["rmse_beta"] == pytest.approx(e_beta.pow(2).mean().sqrt().item(), abs=1e-6)
+    assert metrics["std_beta"] == pytest.approx(e_beta.std(unbiased=False).item(), abs=1e-6)
+    # sensible magnitudes: IoU >= 0.6 pins the azimuth well, the distance less (the paper's RMSE rho is 0.55 m)
+    assert metrics["rmse_beta"] < 0.1 and metrics["rmse_rho"] < 1.0
     assert 1 <= metrics["avg_steps"] <= 60
     assert metrics["detections_per_s"] > 0 and metrics["net_evals_per_image"] >= metrics["avg_steps"]
     # without a scorer all six starts run, in start order

@@ -330,8 +330,9 @@ class BoxSearchEnv(EnvBase):
             idx = pairs[c, 0].to(self.device)
             self.start_index[slots] = pairs[c, 1].to(self.device)
         self.image_index[slots] = idx
-        self.images[slots] = self.data_images[idx]
-        self.images_float[slots] = self.data_images[idx].to(torch.float32)
+        for slot, i in zip(slots.tolist(), idx.tolist()):  # in place: far cheaper than advanced indexing
+            self.images[slot].copy_(self.data_images[i])
+            self.images_float[slot].copy_(self.data_images[i])
         self.found[slots] = False
         self.step_count[slots] = 0
         self.history[slots] = 0

@@ -131,6 +131,8 @@ class OmniDetectionEnv(BoxSearchEnv):
             ],
             dim=-1,
         )
+        if gt_boxes.ndim != 3 or gt_boxes.shape[-1] != 5 or gt_valid.shape != gt_boxes.shape[:2]:
+            raise ValueError(f"gt_boxes must be (M, P, 5) world boxes with gt_valid (M, P), got {tuple(gt_boxes.shape)} and {tuple(gt_valid.shape)}")
         gt_boxes = gt_boxes.to(torch.float32).clone()
         gt_boxes[~gt_valid] = torch.tensor([1.0, 0.0, 0.0, 0.5, 1.0])  # padding, masked out of IoUs
         super().__init__(images, gt_boxes, gt_valid, **kwargs)

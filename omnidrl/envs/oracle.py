@@ -23,30 +23,22 @@ class GreedyIoUPolicy(TensorDictModuleBase):
     ``action_value`` (N × 9): the IoU each move would reach, and the current IoU for the
     trigger (so the trigger's value is the oracle's confidence, as for a Q-network).
 
-    With ``mode="positive"`` it instead picks uniformly among the actions whose reward is
-    positive (the moves that raise the IoU, or the trigger once IoU ≥ τ), falling back to
-    the greedy choice when there is none: Caicedo & Lazebnik's guided exploration.
-
     Args:
         env: the environment whose ground truth the oracle sees.
         min_gain: a move must raise the IoU by more than this to be taken.
-        mode: ``"greedy"`` or ``"positive"``.
-        generator: random source of the ``"positive"`` choices.
+        action_key, value_key: where to write the action and the values; training uses
+            ``("expert_action", "expert_value")`` to label transitions without acting.
     """
 
-    in_keys = ["box", "iou"]
-    out_keys = ["action", "action_value"]
-
-    def __init__(self, env: BoxSearchEnv, min_gain: float = 1e-4, mode: str = "greedy", generator: torch.Generator | None = None) -> None:
+    def __init__(self, env: BoxSearchEnv, min_gain: float = 1e-4, action_key: str = "action", value_key: str = "action_value") -> None:
         super().__init__()
         if not isinstance(env, BoxSearchEnv):
             raise TypeError(f"env must be a BoxSearchEnv, got {type(env).__name__}")
-        if mode not in ("greedy", "positive"):
-            raise ValueError(f"mode must be 'greedy' or 'positive', got {mode!r}")
         self.env = env
         self.min_gain = min_gain
-        self.mode = mode
-        self.generator = generator
+        self.action_key, self.value_key = action_key, value_key
+        self.in_keys = ["box", "iou"]
+        self.out_keys = [action_key, value_key]
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -63,17 +55,15 @@ class GreedyIoUPolicy(TensorDictModuleBase):
         gains = torch.where(usable, iou, torch.full_like(iou, -1.0)).amax(-1).clamp_min(0.0)  # (n, 8)
         current = tensordict.get("iou").reshape(n)
         best_gain, best = gains.max(-1)
-        stuck = (best_gain <= current + self.min_gain) & (current < env.iou_threshold)
+        # look two moves ahead only where the box already overlaps someone: from nowhere, two
+        # moves rarely reach a person either, and the look-ahead costs 64 IoUs a slot
+        stuck = (best_gain <= current + self.min_gain) & (current < env.iou_threshold) & (current > 0)
         if stuck.any():
             best, best_gain = self._look_ahead(candidates, slots, stuck, best, best_gain, usable)
         trigger = (current >= env.iou_threshold) | (best_gain <= current + self.min_gain)
         action = torch.where(trigger, torch.full_like(best, TRIGGER), best)
-        if self.mode == "positive":
-            good = torch.cat((gains > current[:, None] + self.min_gain, (current >= env.iou_threshold)[:, None]), dim=-1)
-            weights = torch.where(good.any(-1, keepdim=True), good.float(), torch.nn.functional.one_hot(action, NUM_ACTIONS).float())
-            action = torch.multinomial(weights.cpu(), 1, generator=self.generator).squeeze(-1).to(action.device)
-        tensordict.set("action", torch.nn.functional.one_hot(action, NUM_ACTIONS).to(torch.long))
-        tensordict.set("action_value", torch.cat((gains, current[:, None]), dim=-1).to(torch.float32))
+        tensordict.set(self.action_key, torch.nn.functional.one_hot(action, NUM_ACTIONS).to(torch.long))
+        tensordict.set(self.value_key, torch.cat((gains, current[:, None]), dim=-1).to(torch.float32))
         return tensordict
 
     def _look_ahead(self, candidates, slots, stuck, best, best_gain, usable):

@@ -82,27 +82,29 @@ class BoltzmannExploration(TensorDictModuleBase):
 
 
 class GuidedExploration(TensorDictModuleBase):
-    """With probability p, replace ``action`` by a guide's (e.g. the oracle's positive moves).
+    """With probability p, replace ``action`` by one of the actions an expert rates positive.
 
-    Caicedo & Lazebnik's guided exploration: some exploratory actions are chosen among
-    those known to be good, so that successful searches reach the replay buffer early.
-    p anneals linearly from ``prob_init`` to ``prob_end`` over ``annealing_num_steps``
-    :meth:`step` calls; under deterministic exploration the module does nothing.
-
-    Args:
-        guide: a TensorDict module writing ``action`` (one-hot) for the same batch.
-        prob_init, prob_end, annealing_num_steps: the schedule of p.
-        generator: random source of the coin flips.
+    Caicedo & Lazebnik's guided exploration: some exploratory actions are drawn uniformly
+    among those with a positive reward (moves that raise the IoU, or the trigger once the
+    IoU reaches τ), so that successful searches reach the replay buffer early. It reads
+    an expert's labels written earlier in the policy (by
+    :class:`~omnidrl.envs.oracle.GreedyIoUPolicy` with ``action_key="expert_action"``,
+    ``value_key="expert_value"``: the IoU each move reaches, then the current IoU), and
+    falls back to the expert's own action when nothing is positive. p anneals linearly
+    from ``prob_init`` to ``prob_end`` over ``annealing_num_steps`` :meth:`step` calls;
+    under deterministic exploration the module does nothing.
     """
 
     def __init__(
         self,
-        guide: TensorDictModuleBase,
         prob_init: float = 0.5,
         prob_end: float = 0.0,
         annealing_num_steps: int = 50_000,
         *,
+        iou_threshold: float = 0.6,
         action_key="action",
+        expert_action_key="expert_action",
+        expert_value_key="expert_value",
         generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
@@ -110,10 +112,10 @@ class GuidedExploration(TensorDictModuleBase):
             raise ValueError(f"probabilities must be in [0, 1], got {prob_init}, {prob_end}")
         if annealing_num_steps < 1:
             raise ValueError(f"annealing_num_steps must be >= 1, got {annealing_num_steps}")
-        self.guide = guide
-        self.in_keys = list(guide.in_keys) + [action_key]
+        self.in_keys = [action_key, expert_action_key, expert_value_key]
         self.out_keys = [action_key]
-        self.action_key = action_key
+        self.action_key, self.expert_action_key, self.expert_value_key = action_key, expert_action_key, expert_value_key
+        self.iou_threshold = iou_threshold
         self.prob_init, self.prob_end = float(prob_init), float(prob_end)
         self.annealing_num_steps = int(annealing_num_steps)
         self.generator = generator
@@ -133,7 +135,14 @@ class GuidedExploration(TensorDictModuleBase):
         if exploration_type() not in (ExplorationType.RANDOM, None) or p <= 0:
             return tensordict
         action = tensordict.get(self.action_key)
-        guided = self.guide(tensordict.copy()).get(self.action_key).to(action.dtype)
+        value = tensordict.get(self.expert_value_key)  # (..., 9): IoU after each move, then the current IoU
+        current = value[..., -1:]
+        positive = torch.cat((value[..., :-1] > current + 1e-4, current >= self.iou_threshold), dim=-1)
+        expert = tensordict.get(self.expert_action_key).to(torch.float32)
+        weights = torch.where(positive.any(-1, keepdim=True), positive.to(torch.float32), expert)
+        flat = weights.reshape(-1, weights.shape[-1]).cpu()
+        idx = torch.multinomial(flat, 1, generator=self.generator).reshape(weights.shape[:-1])
+        guided = torch.nn.functional.one_hot(idx, weights.shape[-1]).to(action.dtype).to(action.device)
         coin = torch.rand(action.shape[:-1], generator=self.generator) < p
         tensordict.set(self.action_key, torch.where(coin.to(action.device)[..., None], guided, action))
         return tensordict
