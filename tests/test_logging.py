@@ -456,3 +456,36 @@ def test_invalid_inputs_raise_clear_errors(tmp_path, camera):
             logger.log_scalar("train/x", "high")
         with pytest.raises(ValueError, match="video"):
             logger.log_video("v", torch.zeros(4, 4, 8, 8))
+
+
+def test_a_real_environment_rollout_is_recorded_as_the_env_reports_it(tmp_path, camera):
+    """IoU and 3D agent box read back from the file equal what OmniDetectionEnv reported."""
+    from torchrl.envs.utils import step_mdp
+
+    from omnidrl.envs import OmniDetectionEnv
+    from omnidrl.envs.oracle import GreedyIoUPolicy
+
+    images = smooth_images(2)
+    gt = torch.tensor([[[1.5, 0.8, 0.0, 0.6, 1.7]], [[2.0, -1.0, 0.0, 0.5, 1.6]]])
+    env = OmniDetectionEnv(camera, images, gt, torch.ones(2, 1, dtype=torch.bool), num_envs=2, crop_size=32,
+                           mode="eval", start_size=(1.2, 1.8))
+    policy = GreedyIoUPolicy(env)
+    td = env.reset()
+    ious, boxes = [], []
+    with RerunLogger("real", tmp_path) as logger:
+        for t in range(6):
+            td = env.step(policy(td))
+            logger.log_env_step(env, td, step=t)
+            ious.append(float(td["iou"][0, 0]))
+            boxes.append(td["box"][0].clone())
+            td = step_mdp(td)
+            if bool(td["done"].any()):
+                break
+    rows = read_rrd(logger.path)
+    logged = [v[0] for v in column(rows, "/agent/env_0/iou", "Scalars:scalars")]
+    assert logged == pytest.approx(ious, abs=1e-6)
+    centres = column(rows, "/world/env_0/agent", "Boxes3D:centers")
+    assert len(centres) == len(boxes)
+    for c, box in zip(centres, boxes):
+        rho, beta, z, w, h = box.tolist()
+        assert c[0] == pytest.approx([rho * math.cos(beta), rho * math.sin(beta), z + h / 2], abs=1e-5)

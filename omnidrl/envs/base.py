@@ -195,8 +195,9 @@ class BoxSearchEnv(EnvBase):
         """IoU (len(slots), ..., P) of boxes (len(slots), ..., D) with every person of those slots' images."""
         return self.pairwise_overlap(box, slots)[0]
 
-    def crop(self, box: Tensor) -> tuple[Tensor, Tensor]:
-        """The crops (N, 3, S, S) float in [0, 255] of every slot's box (N, D), and their pixel bounds (N, 4)."""
+    def crop(self, box: Tensor, slots: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """The crops (n, 3, S, S) float in [0, 255] of boxes (n, D) of ``slots`` (None: every slot,
+        n = N), and their pixel bounds (n, 4)."""
         raise NotImplementedError
 
     def normalise_box(self, box: Tensor) -> Tensor:
@@ -294,30 +295,45 @@ class BoxSearchEnv(EnvBase):
         """Randomly perturbed copies of start boxes (n, D) (for training)."""
         return box
 
-    def _observe(self, target: tuple[Tensor, Tensor, Tensor] | None = None) -> TensorDict:
-        """The observation of the current boxes; ``target`` from :meth:`_target` if known."""
-        crops, bounds = self.crop(self.box)
+    def _observe(self, target: tuple[Tensor, Tensor, Tensor] | None = None, slots: Tensor | None = None) -> TensorDict:
+        """The observation of the current boxes; ``target`` from :meth:`_target` if known.
+
+        With ``slots``, only those slots are recomputed (a partial reset); the others keep
+        the observation of the previous call.
+        """
+        every = slots is None
+        idx_slots = torch.arange(self.num_envs, device=self.device) if every else slots
+        box = self.box if every else self.box[slots]
+        crops, bounds = self.crop(box, None if every else slots)
         if target is None:
-            target = self._target(self.box, torch.arange(self.num_envs, device=self.device))
+            target = self._target(box, idx_slots)
         iou, idx, coverage = target
-        self._current_iou = iou
-        target = self.data_boxes[self.image_index, idx]
+        image_index = self.image_index[idx_slots]
         out = {
             "pixels": crops.round().clamp(0, 255).to(torch.uint8),
-            "box": self.box.clone(),
+            "box": box.clone(),
             "iou": iou[:, None].to(torch.float32),
             "person_coverage": coverage[:, None].to(torch.float32),
-            "target_box": target.clone(),
+            "target_box": self.data_boxes[image_index, idx],
             "crop_bounds": bounds.to(torch.float32),
-            "image_index": self.image_index.clone(),
-            "start_index": self.start_index.clone(),
-            "step_count": self.step_count.clone(),
+            "image_index": image_index.clone(),
+            "start_index": self.start_index[idx_slots].clone(),
+            "step_count": self.step_count[idx_slots].clone(),
         }
         if self.history_length:
-            out["action_history"] = self.history[:, : self.history_length].flatten(1).clone()
+            out["action_history"] = self.history[idx_slots, : self.history_length].flatten(1).clone()
         if self.use_box_features:
-            out["box_features"] = self.normalise_box(self.box).to(torch.float32)
-        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+            out["box_features"] = self.normalise_box(box).to(torch.float32)
+        if every:
+            self._current_iou = iou
+            self._last_obs = TensorDict(out, batch_size=self.batch_size, device=self.device)
+        else:
+            self._current_iou = self._current_iou.clone()
+            self._current_iou[slots] = iou
+            obs = self._last_obs.clone()
+            obs[slots] = TensorDict(out, batch_size=[slots.numel()], device=self.device)
+            self._last_obs = obs
+        return self._last_obs.clone()
 
     def _load_slots(self, slots: Tensor) -> None:
         n = slots.numel()
@@ -369,7 +385,8 @@ class BoxSearchEnv(EnvBase):
             slots = slots[mask.to(self.device)]
         if slots.numel():
             self._load_slots(slots)
-        out = self._observe()
+        partial = mask is not None and getattr(self, "_last_obs", None) is not None
+        out = self._observe(slots=slots if partial else None)
         false = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device)
         out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
         return out

@@ -216,14 +216,15 @@ class ImageBoxEnv(BoxSearchEnv):
         union = w * h + gt_area - inter
         return inter / union.clamp_min(1e-6), (inter / gt_area.clamp_min(1e-6)).clamp_max(1.0)
 
-    def crop(self, box: Tensor) -> tuple[Tensor, Tensor]:
+    def crop(self, box: Tensor, slots: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        images = self.images_float if slots is None else self.images_float[slots]
         x, y, w, h = box.unbind(-1)
         u0, v0 = (x - w / 2).clamp_min(0), (y - h / 2).clamp_min(0)
         u1, v1 = (x + w / 2).clamp_max(self.image_width - 1), (y + h / 2).clamp_max(self.image_height - 1)
         quad = torch.stack(
             (torch.stack((u0, v0), -1), torch.stack((u1, v0), -1), torch.stack((u1, v1), -1), torch.stack((u0, v1), -1)), dim=1
         )
-        crops = kornia.geometry.transform.crop_and_resize(self.images_float, quad, (self.crop_size, self.crop_size), align_corners=True)
+        crops = kornia.geometry.transform.crop_and_resize(images, quad, (self.crop_size, self.crop_size), align_corners=True)
         return crops, torch.stack((u0, v0, u1, v1), -1)
 
     def normalise_box(self, box: Tensor) -> Tensor:

@@ -215,7 +215,8 @@ class OmniDetectionEnv(BoxSearchEnv):
         iou = inter / (area_box + area_gt - inter).clamp_min(1e-12)
         return iou, inter / area_gt.clamp_min(1e-12)
 
-    def crop(self, box: Tensor) -> tuple[Tensor, Tensor]:
+    def crop(self, box: Tensor, slots: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        images = self.images_float if slots is None else self.images_float[slots]
         s = self.crop_size
         bounds = box_image_bounds(self.camera, box)
         if self.crop_mode == "enclosing":
@@ -226,7 +227,7 @@ class OmniDetectionEnv(BoxSearchEnv):
                 (torch.stack((u0, v0), -1), torch.stack((u1, v0), -1), torch.stack((u1, v1), -1), torch.stack((u0, v1), -1)),
                 dim=1,
             )
-            crops = kornia.geometry.transform.crop_and_resize(self.images_float, quad, (s, s), align_corners=True)
+            crops = kornia.geometry.transform.crop_and_resize(images, quad, (s, s), align_corners=True)
             return crops, bounds
         # rectified: rows from the top edge down, columns from the β+ side (viewer's left) to β−
         corners = box_corners(box)  # (N, 4, 3): x1, x2, x3, x4
@@ -240,7 +241,7 @@ class OmniDetectionEnv(BoxSearchEnv):
         grid = torch.stack(
             (2 * pix[..., 0] / (self.camera.width - 1) - 1, 2 * pix[..., 1] / (self.camera.height - 1) - 1), dim=-1
         )
-        crops = F.grid_sample(self.images_float, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+        crops = F.grid_sample(images, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
         return crops, bounds
 
     def normalise_box(self, box: Tensor) -> Tensor:

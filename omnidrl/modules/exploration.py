@@ -1,4 +1,5 @@
-"""Boltzmann (softmax) exploration, the paper's exploration strategy, as a TensorDict module."""
+"""Exploration modules: Boltzmann (softmax) exploration, the paper's strategy, and
+Caicedo & Lazebnik's guided exploration."""
 
 from __future__ import annotations
 
@@ -10,7 +11,26 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 __all__ = ["BoltzmannExploration", "GuidedExploration"]
 
 
-class BoltzmannExploration(TensorDictModuleBase):
+class _Annealed(TensorDictModuleBase):
+    """A module with a value annealed linearly from ``init`` to ``end`` over ``steps`` frames."""
+
+    def __init__(self, init: float, end: float, steps: int) -> None:
+        super().__init__()
+        if steps < 1:
+            raise ValueError(f"annealing_num_steps must be >= 1, got {steps}")
+        self._init, self._end, self.annealing_num_steps = float(init), float(end), int(steps)
+        self.register_buffer("num_steps", torch.zeros((), dtype=torch.long))
+
+    def _annealed(self) -> float:
+        frac = min(int(self.num_steps) / self.annealing_num_steps, 1.0)
+        return self._init + frac * (self._end - self._init)
+
+    def step(self, frames: int = 1) -> None:
+        """Advance the annealing by ``frames`` steps (call once per collected batch)."""
+        self.num_steps += int(frames)
+
+
+class BoltzmannExploration(_Annealed):
     """Sample ``action`` from softmax(Q / T) over ``action_value``; T anneals linearly.
 
     Placed after a :class:`torchrl.modules.QValueActor` (like TorchRL's ``EGreedyModule``):
@@ -37,29 +57,20 @@ class BoltzmannExploration(TensorDictModuleBase):
         action_value_key="action_value",
         generator: torch.Generator | None = None,
     ) -> None:
-        super().__init__()
         if not (temperature_init > 0 and temperature_end > 0):
             raise ValueError(f"temperatures must be > 0, got {temperature_init}, {temperature_end}")
-        if annealing_num_steps < 1:
-            raise ValueError(f"annealing_num_steps must be >= 1, got {annealing_num_steps}")
+        super().__init__(temperature_init, temperature_end, annealing_num_steps)
         self.in_keys = [action_value_key]
         self.out_keys = [action_key]
         self.action_key = action_key
         self.action_value_key = action_value_key
         self.temperature_init = float(temperature_init)
         self.temperature_end = float(temperature_end)
-        self.annealing_num_steps = int(annealing_num_steps)
         self.generator = generator
-        self.register_buffer("num_steps", torch.zeros((), dtype=torch.long))
 
     @property
     def temperature(self) -> float:
-        frac = min(int(self.num_steps) / self.annealing_num_steps, 1.0)
-        return self.temperature_init + frac * (self.temperature_end - self.temperature_init)
-
-    def step(self, frames: int = 1) -> None:
-        """Advance the annealing by ``frames`` steps."""
-        self.num_steps += int(frames)
+        return self._annealed()
 
     def probabilities(self, action_value: torch.Tensor) -> torch.Tensor:
         """softmax(Q / T) (..., A) at the current temperature."""
@@ -81,7 +92,7 @@ class BoltzmannExploration(TensorDictModuleBase):
         return tensordict
 
 
-class GuidedExploration(TensorDictModuleBase):
+class GuidedExploration(_Annealed):
     """With probability p, replace ``action`` by one of the actions an expert rates positive.
 
     Caicedo & Lazebnik's guided exploration: some exploratory actions are drawn uniformly
@@ -107,27 +118,19 @@ class GuidedExploration(TensorDictModuleBase):
         expert_value_key="expert_value",
         generator: torch.Generator | None = None,
     ) -> None:
-        super().__init__()
         if not (0 <= prob_end <= 1 and 0 <= prob_init <= 1):
             raise ValueError(f"probabilities must be in [0, 1], got {prob_init}, {prob_end}")
-        if annealing_num_steps < 1:
-            raise ValueError(f"annealing_num_steps must be >= 1, got {annealing_num_steps}")
+        super().__init__(prob_init, prob_end, annealing_num_steps)
         self.in_keys = [action_key, expert_action_key, expert_value_key]
         self.out_keys = [action_key]
         self.action_key, self.expert_action_key, self.expert_value_key = action_key, expert_action_key, expert_value_key
         self.iou_threshold = iou_threshold
         self.prob_init, self.prob_end = float(prob_init), float(prob_end)
-        self.annealing_num_steps = int(annealing_num_steps)
         self.generator = generator
-        self.register_buffer("num_steps", torch.zeros((), dtype=torch.long))
 
     @property
     def probability(self) -> float:
-        frac = min(int(self.num_steps) / self.annealing_num_steps, 1.0)
-        return self.prob_init + frac * (self.prob_end - self.prob_init)
-
-    def step(self, frames: int = 1) -> None:
-        self.num_steps += int(frames)
+        return self._annealed()
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
