@@ -17,7 +17,8 @@ afterwards, which gives the same result as running them one after the other.
 Metrics (:func:`detection_metrics`): ``avg_steps`` (mean steps per image), ``avg_iou``
 (mean IoU of the detections), ``correct_pct`` (percentage of images whose detection has
 IoU ≥ τ), ``rmse_rho``/``std_rho`` (metres) and ``rmse_beta``/``std_beta`` (radians) of the
-detection's position error against the person it overlaps most (world boxes only),
+detection's position error against the person it overlaps most (NaN for pixel boxes,
+which have no world position, and when nothing is detected),
 ``detections`` and ``images``.
 """
 
@@ -197,19 +198,18 @@ def detection_metrics(records: RunRecords, rank: Tensor, num_images: int, iou_th
         "avg_iou": float(ious.mean()) if runs.numel() else 0.0,
         "correct_pct": 100.0 * float(correct.sum()) / max(num_images, 1),
     }
-    if world_boxes:
-        if runs.numel():
-            err_rho = records.box[runs, 0] - records.target_box[runs, 0]
-            d = records.box[runs, 1] - records.target_box[runs, 1]
-            err_beta = torch.atan2(torch.sin(d), torch.cos(d))
-            metrics.update(
-                rmse_rho=float(err_rho.pow(2).mean().sqrt()),
-                rmse_beta=float(err_beta.pow(2).mean().sqrt()),
-                std_rho=float(err_rho.std(unbiased=False)),
-                std_beta=float(err_beta.std(unbiased=False)),
-            )
-        else:
-            metrics.update(rmse_rho=math.nan, rmse_beta=math.nan, std_rho=math.nan, std_beta=math.nan)
+    if world_boxes and runs.numel():
+        err_rho = records.box[runs, 0] - records.target_box[runs, 0]
+        d = records.box[runs, 1] - records.target_box[runs, 1]
+        err_beta = torch.atan2(torch.sin(d), torch.cos(d))
+        metrics.update(
+            rmse_rho=float(err_rho.pow(2).mean().sqrt()),
+            rmse_beta=float(err_beta.pow(2).mean().sqrt()),
+            std_rho=float(err_rho.std(unbiased=False)),
+            std_beta=float(err_beta.std(unbiased=False)),
+        )
+    else:  # nothing detected, or pixel boxes: no world position to compare
+        metrics.update(rmse_rho=math.nan, rmse_beta=math.nan, std_rho=math.nan, std_beta=math.nan)
     return metrics
 
 

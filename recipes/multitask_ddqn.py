@@ -100,8 +100,13 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
     show = not args.no_progress
 
     # data and environments: training slots draw random train images; evaluation walks the test split
-    dataset = get_dataset(args.data, progress=show)
+    try:
+        dataset = get_dataset(args.data, progress=show)
+    except (FileNotFoundError, ValueError) as exc:
+        sys.exit(f"error: --data {args.data}: {exc}")
     train_set, test_set = dataset.split("train"), dataset.split("test")
+    if len(train_set) == 0 or len(test_set) == 0:
+        sys.exit(f"error: --data {args.data} needs images in both the 'train' and 'test' splits")
     factory = EnvFactory(args.data, "train", preset, kind=args.env_kind, device=args.device, seed=args.seed)
     unwarper = None
     if args.env_kind == "panorama":
@@ -211,41 +216,47 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
     bar = tqdm(total=preset.total_frames, initial=frames, desc=f"{recipe} [{preset.name}]", unit="frame", disable=not show)
     last_ckpt, last_eval, stats = frames, frames, {}
     with logger:
-        for data in collector:
-            if frames >= preset.total_frames:
-                break
-            frames += data.numel()
-            bar.update(data.numel())
-            if args.workers == 1 and args.env_kind == "omni":  # the logger draws world boxes
-                log_collected(logger, env, data if data.ndim == 2 else data.unsqueeze(0), frames)
-            buffer.extend(replay_view(data.reshape(-1)))
-            exploration.step(data.numel())
-            if guided is not None:
-                guided.step(data.numel())
-            if len(buffer) >= preset.warmup_frames:
-                for _ in range(preset.updates_per_batch):
-                    stats = update(buffer.sample().to(args.device))
-                    updates += 1
-                collector.update_policy_weights_()
-            episode_reward = data["next", "reward"][data["next", "done"]].float()
-            logger.log_update(frames, temperature=getattr(exploration, "temperature", None), lr=preset.lr,
-                              replay_fill=len(buffer), updates=updates, mean_q=data["chosen_action_value"].mean().item(),
-                              **stats)
-            bar.set_postfix(loss=f"{stats.get('dqn_loss', float('nan')):.3f}", T=f"{exploration.temperature:.2f}"
-                            if hasattr(exploration, "temperature") else "", trig=f"{episode_reward.mean().item():.1f}"
-                            if episode_reward.numel() else "")
-            if preset.eval_every and frames - last_eval >= preset.eval_every:
-                logger.log_eval(run_eval(preset.eval_images), frames)
-                last_eval = frames
-            if frames - last_ckpt >= preset.checkpoint_every:
-                checkpoint()
-                last_ckpt = frames
+        try:
+            for data in collector:
+                if frames >= preset.total_frames:
+                    break
+                frames += data.numel()
+                bar.update(data.numel())
+                if args.workers == 1 and args.env_kind == "omni":  # the logger draws world boxes
+                    log_collected(logger, env, data if data.ndim == 2 else data.unsqueeze(0), frames)
+                buffer.extend(replay_view(data.reshape(-1)))
+                exploration.step(data.numel())
+                if guided is not None:
+                    guided.step(data.numel())
+                if len(buffer) >= preset.warmup_frames:
+                    for _ in range(preset.updates_per_batch):
+                        stats = update(buffer.sample().to(args.device))
+                        updates += 1
+                    collector.update_policy_weights_()
+                episode_reward = data["next", "reward"][data["next", "done"]].float()
+                logger.log_update(frames, temperature=getattr(exploration, "temperature", None), lr=preset.lr,
+                                  replay_fill=len(buffer), updates=updates, mean_q=data["chosen_action_value"].mean().item(),
+                                  **stats)
+                bar.set_postfix(loss=f"{stats.get('dqn_loss', float('nan')):.3f}",
+                                agree=f"{stats.get('expert_agreement', float('nan')):.2f}",
+                                T=f"{exploration.temperature:.2f}" if hasattr(exploration, "temperature") else "",
+                                trig=f"{episode_reward.mean().item():.1f}" if episode_reward.numel() else "")
+                if preset.eval_every and frames - last_eval >= preset.eval_every:
+                    logger.log_eval(run_eval(preset.eval_images), frames)
+                    last_eval = frames
+                if frames - last_ckpt >= preset.checkpoint_every:
+                    checkpoint()
+                    last_ckpt = frames
+        except KeyboardInterrupt:
+            checkpoint()
+            collector.shutdown()
+            sys.exit(f"\ninterrupted at frame {frames}: checkpoint written to {ckpt_path}; continue with --resume")
         collector.shutdown()
         bar.close()
         checkpoint()
         train_seconds = time.time() - start_time
         metrics = run_eval(args.eval_images)
-        metrics.update(train_seconds=train_seconds, updates=updates, seed=args.seed, preset=preset.name,
+        metrics.update(train_seconds=train_seconds, wall_seconds=time.time() - start_time, updates=updates, seed=args.seed, preset=preset.name,
                        network=args.network, env=args.env_kind, data=args.data)
         logger.log_eval({k: v for k, v in metrics.items() if isinstance(v, (int, float))}, frames)
     write_json(run_dir / "metrics.json", metrics)

@@ -82,7 +82,7 @@ def test_detection_metrics_edge_cases():
     assert m["detections"] == 0 and m["correct_pct"] == 0 and m["avg_iou"] == 0 and m["avg_steps"] == 70
     assert all(math.isnan(m[k]) for k in ("rmse_rho", "rmse_beta", "std_rho", "std_beta"))
     m = detection_metrics(recs, torch.tensor([0, 0]), num_images=2, world_boxes=False)
-    assert "rmse_rho" not in m and "std_beta" not in m
+    assert all(math.isnan(m[k]) for k in ("rmse_rho", "rmse_beta", "std_rho", "std_beta"))  # pixel boxes: no position
 
 
 def test_select_pairs_threshold():

@@ -195,9 +195,9 @@ class BoxSearchEnv(EnvBase):
         """IoU (len(slots), ..., P) of boxes (len(slots), ..., D) with every person of those slots' images."""
         return self.pairwise_overlap(box, slots)[0]
 
-    def crop(self, box: Tensor, slots: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """The crops (n, 3, S, S) float in [0, 255] of boxes (n, D) of ``slots`` (None: every slot,
-        n = N), and their pixel bounds (n, 4)."""
+    def crop(self, box: Tensor, images: Tensor) -> tuple[Tensor, Tensor]:
+        """The crops (n, 3, S, S) float in [0, 255] of boxes (n, D) in float images (n, 3, H, W),
+        and their pixel bounds (n, 4)."""
         raise NotImplementedError
 
     def normalise_box(self, box: Tensor) -> Tensor:
@@ -304,7 +304,9 @@ class BoxSearchEnv(EnvBase):
         every = slots is None
         idx_slots = torch.arange(self.num_envs, device=self.device) if every else slots
         box = self.box if every else self.box[slots]
-        crops, bounds = self.crop(box, None if every else slots)
+        crops, bounds = self.crop(self.box, self.images_float)
+        if not every:  # cropping every slot is cheaper than gathering the reset slots' float images
+            crops, bounds = crops[slots], bounds[slots]
         if target is None:
             target = self._target(box, idx_slots)
         iou, idx, coverage = target

@@ -216,8 +216,7 @@ class ImageBoxEnv(BoxSearchEnv):
         union = w * h + gt_area - inter
         return inter / union.clamp_min(1e-6), (inter / gt_area.clamp_min(1e-6)).clamp_max(1.0)
 
-    def crop(self, box: Tensor, slots: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        images = self.images_float if slots is None else self.images_float[slots]
+    def crop(self, box: Tensor, images: Tensor) -> tuple[Tensor, Tensor]:
         x, y, w, h = box.unbind(-1)
         u0, v0 = (x - w / 2).clamp_min(0), (y - h / 2).clamp_min(0)
         u1, v1 = (x + w / 2).clamp_max(self.image_width - 1), (y + h / 2).clamp_max(self.image_height - 1)

@@ -215,8 +215,7 @@ class OmniDetectionEnv(BoxSearchEnv):
         iou = inter / (area_box + area_gt - inter).clamp_min(1e-12)
         return iou, inter / area_gt.clamp_min(1e-12)
 
-    def crop(self, box: Tensor, slots: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        images = self.images_float if slots is None else self.images_float[slots]
+    def crop(self, box: Tensor, images: Tensor) -> tuple[Tensor, Tensor]:
         s = self.crop_size
         bounds = box_image_bounds(self.camera, box)
         if self.crop_mode == "enclosing":
