@@ -379,7 +379,7 @@ def log_collected(logger, env: BoxSearchEnv, data: TensorDictBase, step: int, en
         td = one[:, t]
         idx = td.get("image_index")
         logger.log_transition(
-            td, env.camera, env.data_images[idx], env.data_boxes[idx], env.data_valid[idx],
+            td, getattr(env, "camera", None), env.data_images[idx], env.data_boxes[idx], env.data_valid[idx],
             step=step - one.shape[1] + t + 1, env_indices=(0,),
         )
 

@@ -96,7 +96,7 @@ def main(argv=None) -> dict:
 
     on_step = None
     logger = None
-    if not args.no_record and kind == "omni":
+    if not args.no_record:
         logger = RerunLogger(out.name, out.parent, spawn=args.rerun_spawn, connect=args.rerun_connect,
                              env_indices=None, file_name="evaluation.rrd", action_names=env.action_names)
         steps = {"n": 0}

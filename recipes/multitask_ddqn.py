@@ -222,7 +222,7 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
                     break
                 frames += data.numel()
                 bar.update(data.numel())
-                if args.workers == 1 and args.env_kind == "omni":  # the logger draws world boxes
+                if args.workers == 1:
                     log_collected(logger, env, data if data.ndim == 2 else data.unsqueeze(0), frames)
                 buffer.extend(replay_view(data.reshape(-1)))
                 exploration.step(data.numel())

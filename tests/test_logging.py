@@ -29,6 +29,7 @@ from torchrl.record.loggers import Logger
 
 from omnidrl.camera import UnifiedCamera, look_down_pose
 from omnidrl.logging import DEFAULT_ACTION_NAMES, RerunLogger, boxes3d_arrays
+from omnidrl.logging.rerun_logger import PIXEL_OFFSET
 
 HEIGHT = 2.5  # camera height (m)
 FOCAL, CENTRE, SIZE = 40.0, 48.0, 96
@@ -489,3 +490,35 @@ def test_a_real_environment_rollout_is_recorded_as_the_env_reports_it(tmp_path, 
     for c, box in zip(centres, boxes):
         rho, beta, z, w, h = box.tolist()
         assert c[0] == pytest.approx([rho * math.cos(beta), rho * math.sin(beta), z + h / 2], abs=1e-5)
+
+
+def test_pixel_rectangles_of_the_image_domain_env_are_recorded(tmp_path, camera):
+    """ImageBoxEnv (no world boxes): rectangles become Boxes2D with the env's centre and size, no 3D path."""
+    from torchrl.envs.utils import step_mdp
+
+    from omnidrl.envs.image_box import ImageBoxEnv
+    from omnidrl.envs.oracle import GreedyIoUPolicy
+
+    gt = torch.tensor([[[1.5, 0.8, 0.0, 0.6, 1.7]]])
+    env = ImageBoxEnv.distorted(camera, smooth_images(1), gt, torch.ones(1, 1, dtype=torch.bool), num_envs=1,
+                                crop_size=32, mode="eval", mask_scale=2)
+    policy = GreedyIoUPolicy(env)
+    td = env.reset()
+    boxes, ious = [], []
+    with RerunLogger("pixels", tmp_path, action_names=env.action_names) as logger:
+        for t in range(3):
+            td = env.step(policy(td))
+            logger.log_env_step(env, td, step=t)
+            boxes.append(td["box"][0].clone())
+            ious.append(float(td["iou"][0, 0]))
+            td = step_mdp(td)
+    rows = read_rrd(logger.path)
+    assert [v[0] for v in column(rows, "/agent/env_0/iou", "Scalars:scalars")] == pytest.approx(ious, abs=1e-6)
+    centres = column(rows, "/image/env_0/agent", "Boxes2D:centers")
+    halves = column(rows, "/image/env_0/agent", "Boxes2D:half_sizes")
+    assert len(centres) == len(boxes) == len(halves)
+    for c, h, box in zip(centres, halves, boxes):
+        x, y, w, hh = box.tolist()
+        assert c[0] == pytest.approx([x + PIXEL_OFFSET, y + PIXEL_OFFSET], abs=1e-4)
+        assert h[0] == pytest.approx([w / 2, hh / 2], abs=1e-4)
+    assert "/world/env_0/path" not in rows and "/world/env_0/agent" not in rows

@@ -541,12 +541,12 @@ class RerunLogger(Logger):
         (see :meth:`log_transition`). Call it after ``env.step(td)`` and before the finished
         environments are reset, so that ``env.images`` still shows ``td``'s scenes.
         """
-        missing = [a for a in ("camera", "images", "gt_boxes", "gt_valid") if not hasattr(env, a)]
+        missing = [a for a in ("images", "gt_boxes", "gt_valid") if not hasattr(env, a)]
         if missing:
             raise TypeError(f"env ({type(env).__name__}) lacks the attribute(s) {missing} that log_env_step reads")
         self.log_transition(
             td,
-            env.camera,
+            getattr(env, "camera", None),
             env.images,
             env.gt_boxes,
             env.gt_valid,
@@ -598,7 +598,9 @@ class RerunLogger(Logger):
         self._transitions += 1
         if not selected:
             return
-        self._use_camera(camera)
+        world = td.get("box").shape[-1] == 5
+        if world:
+            self._use_camera(camera)
         starts = self._episode_starts(td, selected, new_episode_mask, n)
         for env, start in zip(selected, starts):
             one = td[env].cpu()  # this slot's transition, batch []; an integer index is a view
@@ -607,16 +609,18 @@ class RerunLogger(Logger):
                 track.episode += 1
                 track.path.clear()
                 track.visuals_pending = True
-            track.path.append(boxes3d_arrays(one["box"], self.box_thickness)[0])
+            if world:
+                track.path.append(boxes3d_arrays(one["box"], self.box_thickness)[0])
             if log_now:
                 self._set_time(step, track.episode)
-                self._log_camera()
+                if world:
+                    self._log_camera()
                 if track.visuals_pending:
                     self._log_episode_visuals(env, track, one, images[env], gt_boxes[env], gt_valid[env])
                 self._log_step_visuals(env, track, one)
             done = one.get(("next", "done"), None)
             track.previous_done = bool(done.any()) if done is not None else False
-            if track.previous_done and ("next", "box") in one.keys(include_nested=True):
+            if world and track.previous_done and ("next", "box") in one.keys(include_nested=True):
                 track.path.append(boxes3d_arrays(one["next", "box"], self.box_thickness)[0])
                 if log_now:
                     self._log_path(env, track)
@@ -662,7 +666,10 @@ class RerunLogger(Logger):
         for key in ("box", "iou", "pixels", "action", ("next", "reward")):
             if key not in keys:
                 raise KeyError(f"td lacks the key {key!r} needed to log a transition")
-        expect = {"box": (5,), "target_box": (5,), "crop_bounds": (4,), "iou": (1,), ("next", "reward"): (1,)}
+        d = td.get("box").shape[-1]
+        if d not in (4, 5):
+            raise ValueError(f"td['box'] must hold world boxes (N, 5) or pixel rectangles (N, 4), got {tuple(td.get('box').shape)}")
+        expect = {"box": (d,), "target_box": (d,), "crop_bounds": (4,), "iou": (1,), ("next", "reward"): (1,)}
         for key, tail in expect.items():
             if key in keys and tuple(td.get(key).shape) != (n, *tail):
                 raise ValueError(f"td[{key!r}] must have shape {(n, *tail)}, got {tuple(td.get(key).shape)}")
@@ -675,16 +682,16 @@ class RerunLogger(Logger):
             if key in keys and tuple(td.get(key).shape) != (n, actions):
                 got = tuple(td.get(key).shape)
                 raise ValueError(f"td[{key!r}] must have shape {(n, actions)} (one column per action name), got {got}")
-        if not isinstance(camera, UnifiedCamera):
-            raise TypeError(f"camera must be an omnidrl.camera.UnifiedCamera, got {type(camera).__name__}")
+        if d == 5 and not isinstance(camera, UnifiedCamera):
+            raise TypeError(f"camera must be an omnidrl.camera.UnifiedCamera for world boxes, got {type(camera).__name__}")
         if not isinstance(images, Tensor) or images.dtype != torch.uint8 or tuple(images.shape[:2]) != (n, 3) or images.ndim != 4:
             got = f"{images.dtype} {tuple(images.shape)}" if isinstance(images, Tensor) else type(images).__name__
             raise ValueError(f"images must be uint8 (N={n}, 3, H, W), got {got}")
-        if (images.shape[3], images.shape[2]) != tuple(camera.image_size):
+        if camera is not None and d == 5 and (images.shape[3], images.shape[2]) != tuple(camera.image_size):
             raise ValueError(f"images are {images.shape[3]}x{images.shape[2]} but camera.image_size is {camera.image_size}")
-        if not isinstance(gt_boxes, Tensor) or gt_boxes.ndim != 3 or gt_boxes.shape[0] != n or gt_boxes.shape[2] != 5:
+        if not isinstance(gt_boxes, Tensor) or gt_boxes.ndim != 3 or gt_boxes.shape[0] != n or gt_boxes.shape[2] != d:
             got = tuple(gt_boxes.shape) if isinstance(gt_boxes, Tensor) else type(gt_boxes).__name__
-            raise ValueError(f"gt_boxes must have shape (N={n}, P, 5), got {got}")
+            raise ValueError(f"gt_boxes must have shape (N={n}, P, {d}) like td['box'], got {got}")
         if not isinstance(gt_valid, Tensor) or gt_valid.dtype != torch.bool or tuple(gt_valid.shape) != tuple(gt_boxes.shape[:2]):
             got = f"{gt_valid.dtype} {tuple(gt_valid.shape)}" if isinstance(gt_valid, Tensor) else type(gt_valid).__name__
             raise ValueError(f"gt_valid must be bool with shape {tuple(gt_boxes.shape[:2])}, got {got}")
@@ -758,6 +765,11 @@ class RerunLogger(Logger):
             rec.log(f"image/env_{env}/{name}", rr.Clear(recursive=False))
             rec.log(f"world/env_{env}/{name}", rr.Clear(recursive=False))
             return
+        if boxes.shape[-1] == 4:  # pixel rectangles (x, y, w, h) of the image-domain baseline: no 3D view
+            centres = boxes[:, :2].to(torch.float64).numpy() + PIXEL_OFFSET
+            sizes = boxes[:, 2:].to(torch.float64).numpy()
+            rec.log(f"image/env_{env}/{name}", rr.Boxes2D(centers=centres, sizes=sizes, colors=color, labels=labels))
+            return
         strips = outline_strips(self._camera, boxes, self.outline_samples)
         rec.log(f"image/env_{env}/{name}", rr.LineStrips2D(strips, colors=color, labels=labels, radii=1.0))
         rec.log(f"world/env_{env}/{name}", boxes3d(boxes, self.box_thickness, color=color, labels=labels))
@@ -799,5 +811,7 @@ class RerunLogger(Logger):
         self._log_path(env, track)
 
     def _log_path(self, env: int, track: _EnvTrack) -> None:
+        if not track.path:  # pixel rectangles have no 3D path
+            return
         strip = np.stack(track.path)
         self.experiment.log(f"world/env_{env}/path", rr.LineStrips3D([strip], colors=PATH_COLOR, radii=0.01, labels=["agent path"]))
