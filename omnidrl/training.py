@@ -29,7 +29,6 @@ from .envs.base import BoxSearchEnv
 from .envs.image_box import ImageBoxEnv
 from .envs.oracle import GreedyIoUPolicy
 from .modules import BoltzmannExploration, ClassifierHead, DQNNet, GuidedExploration, MultiTaskNet
-from .objectives import ClassificationLoss
 
 __all__ = [
     "Preset",
@@ -266,10 +265,6 @@ def make_replay_buffer(preset: Preset, scratch_dir: str | os.PathLike | None = N
     else:
         storage = LazyTensorStorage(preset.buffer_size)
     return TensorDictReplayBuffer(storage=storage, batch_size=preset.batch_size)
-
-
-def classification_loss(net: MultiTaskNet) -> ClassificationLoss:
-    return ClassificationLoss(make_classifier(net))
 
 
 # ---------------------------------------------------------------------- checkpoints
