@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -39,6 +38,8 @@ from typing import Sequence
 import numpy as np
 import torch
 from torch import Tensor
+
+from .io import atomic_write
 
 __all__ = [
     "CalibrationError",
@@ -332,12 +333,9 @@ def save_calibration(path: str | os.PathLike, camera: UnifiedCamera) -> None:
     """
     import cv2
 
-    path = Path(path)
     params = camera.to_opencv()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".yaml", dir=path.parent, prefix=".tmp-calib-")
-    os.close(fd)
-    try:
+
+    def write(tmp: str) -> None:
         fs = cv2.FileStorage(tmp, cv2.FILE_STORAGE_WRITE)
         fs.write("camera_model", "unified")
         fs.write("image_width", int(params["image_size"][0]))
@@ -347,10 +345,8 @@ def save_calibration(path: str | os.PathLike, camera: UnifiedCamera) -> None:
         fs.write("xi", np.array([[params["xi"]]], dtype=np.float64))
         fs.write("camera_from_world", params["camera_from_world"])
         fs.release()
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+
+    atomic_write(path, write, suffix=".yaml")  # FileStorage picks YAML from the extension
 
 
 def load_calibration(

@@ -35,13 +35,7 @@ from omnidrl.training import (
 CHI2_8DOF_P001 = 26.124  # the 99.9 % quantile of the chi-square distribution with 8 degrees of freedom
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Small batches on a loaded 2-core machine run faster on one intra-op thread."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def trunk_out(size: int) -> int:

@@ -27,14 +27,7 @@ OTHER = (3.0, -1.0, 0.0, 0.6, 1.8)
 RED, GREY = (220, 40, 40), (60, 60, 60)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """These batches are tiny: on a loaded 2-core machine torch's intra-op threads only add
-    wake-up latency (a reduction over 6 x 4 values took 10 ms with 2 threads)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

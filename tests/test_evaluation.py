@@ -19,13 +19,7 @@ F64 = torch.float64
 PEOPLE = [(2.0, 0.5, 0.0, 0.55, 1.7), (1.6, -2.2, 0.0, 0.6, 1.6), (2.5, 2.0, 0.0, 0.5, 1.8)]
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Small batches on a loaded 2-core machine run faster on one intra-op thread."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def records(rows) -> RunRecords:

@@ -42,6 +42,7 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from ..camera import CalibrationError, UnifiedCamera, load_calibration, save_calibration
+from ..io import atomic_write
 from ..geometry import BOX_FIELDS, box_edges, box_outline
 
 __all__ = [
@@ -421,14 +422,7 @@ def load_dataset(path: str | os.PathLike) -> OmniDataset:
 
 # ---------------------------------------------------------------------- writing
 def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".tmp-{path.name}-")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    atomic_write(path, lambda tmp: Path(tmp).write_bytes(data))
 
 
 def _record_json(rec: ImageRecord) -> dict:

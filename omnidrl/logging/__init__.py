@@ -10,12 +10,5 @@ from .rerun_logger import (
     outline_strips,
 )
 
-__all__ = [
-    "DEFAULT_ACTION_NAMES",
-    "PIXEL_OFFSET",
-    "RerunLogger",
-    "boxes3d",
-    "boxes3d_arrays",
-    "default_blueprint",
-    "outline_strips",
-]
+from .rerun_logger import __all__  # noqa: E402,F401 - one list of public names
+
