@@ -38,7 +38,10 @@ from tqdm.auto import tqdm
 
 from .envs.base import TRIGGER, BoxSearchEnv
 
-__all__ = ["RunRecords", "run_pairs", "score_starts", "select_pairs", "detection_metrics", "evaluate", "format_paper_table"]
+__all__ = [
+    "RunRecords", "run_pairs", "score_starts", "select_pairs", "detection_metrics", "evaluate", "format_paper_table",
+    "match_detections", "average_precision", "multi_person_metrics",
+]
 
 
 @dataclass
@@ -259,3 +262,84 @@ def format_paper_table(rows: dict[str, dict[str, float]]) -> str:
         cells = [fmt.format(m[key]) if key in m and m[key] == m[key] else "–" for key, _, fmt in _PAPER_COLUMNS]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------- many people per image
+def match_detections(scores: Tensor, ious: Tensor, iou_threshold: float = 0.5) -> Tensor:
+    """COCO's matching in one image: bool (D,) true positives of detections with ``scores``
+    (D,) against ground truth, given their IoUs (D, G).
+
+    Detections are taken best score first; each takes the unmatched ground truth it overlaps
+    most, if that IoU is at least ``iou_threshold``; a ground truth matches at most once.
+    """
+    d = scores.shape[0]
+    tp = torch.zeros(d, dtype=torch.bool)
+    if d == 0 or ious.shape[-1] == 0:
+        return tp
+    free = torch.ones(ious.shape[1], dtype=torch.bool)
+    for i in torch.argsort(-scores, stable=True).tolist():
+        cand = torch.where(free, ious[i], torch.full_like(ious[i], -1.0))
+        best = int(cand.argmax())
+        if float(cand[best]) >= iou_threshold:
+            tp[i] = True
+            free[best] = False
+    return tp
+
+
+def average_precision(scores: Tensor, true_positive: Tensor, num_ground_truth: int, recall_points: int = 101) -> float:
+    """COCO-style AP: the precision envelope averaged at ``recall_points`` recalls in [0, 1].
+
+    ``scores`` (D,) and ``true_positive`` (D,) over all images' detections; recalls the
+    detections never reach count precision 0. NaN when there is no ground truth.
+    """
+    if num_ground_truth <= 0:
+        return math.nan
+    if scores.numel() == 0:
+        return 0.0
+    order = torch.argsort(-scores.double(), stable=True)
+    tp = true_positive[order].double()
+    ctp, cfp = tp.cumsum(0), (1 - tp).cumsum(0)
+    recall = ctp / num_ground_truth
+    precision = ctp / (ctp + cfp)
+    envelope = torch.flip(torch.cummax(torch.flip(precision, [0]), 0).values, [0])  # max precision at recall >= r
+    total = 0.0
+    for r in torch.linspace(0, 1, recall_points, dtype=torch.float64).tolist():
+        reach = (recall >= r - 1e-12).nonzero()
+        total += float(envelope[reach[0, 0]]) if reach.numel() else 0.0
+    return total / recall_points
+
+
+def multi_person_metrics(
+    detections: list[tuple[Tensor, Tensor]],
+    ground_truth: list[Tensor],
+    iou: Callable[[Tensor, Tensor], Tensor],
+    iou_threshold: float = 0.5,
+) -> dict[str, float]:
+    """Precision, recall and AP of detections over images with several people.
+
+    ``detections[i]`` is (boxes (D, 5), scores (D,)) of image i, ``ground_truth[i]`` its
+    people (G, 5); ``iou(a (D, 1, 5), b (1, G, 5))`` the IoU (D, G) (e.g. :func:`omnidrl.geometry.box_iou`
+    with the camera). Precision and recall count every reported detection.
+    """
+    if len(detections) != len(ground_truth):
+        raise ValueError(f"detections ({len(detections)}) and ground_truth ({len(ground_truth)}) must list the same images")
+    all_scores, all_tp, num_gt = [], [], 0
+    for (boxes, scores), gt in zip(detections, ground_truth):
+        num_gt += gt.shape[0]
+        if boxes.shape[0] and gt.shape[0]:
+            ious = iou(boxes[:, None, :], gt[None, :, :])
+        else:
+            ious = torch.zeros(boxes.shape[0], gt.shape[0])
+        all_tp.append(match_detections(scores.cpu(), ious.cpu(), iou_threshold))
+        all_scores.append(scores.cpu().double())
+    scores, tp = torch.cat(all_scores) if all_scores else torch.zeros(0), torch.cat(all_tp) if all_tp else torch.zeros(0, dtype=torch.bool)
+    n_det, n_tp = int(scores.numel()), int(tp.sum())
+    return {
+        "images": float(len(detections)),
+        "people": float(num_gt),
+        "detections": float(n_det),
+        "true_positives": float(n_tp),
+        "precision": n_tp / n_det if n_det else math.nan,
+        "recall": n_tp / num_gt if num_gt else math.nan,
+        "ap50": average_precision(scores, tp, num_gt),
+    }

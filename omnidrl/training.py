@@ -83,6 +83,7 @@ class Preset:
     train_start: str = "mixed"
     crop_mode: str = "enclosing"
     demo_frames: int = 0  # oracle transitions put in the buffer before training
+    pretrain_updates: int = 0  # updates on those demonstrations alone before collection starts (DQfD)
     guided: tuple[float, float] = (0.0, 0.0)  # guided exploration: P(oracle's positive action), annealed over
     guided_frames: int = 50_000  # frames
     expert_margin: float = 0.0  # weight of DQfD's large-margin loss on the oracle's labels (0: off)

@@ -67,6 +67,7 @@ def parse_args(argv, network: str, env_kind: str) -> argparse.Namespace:
     p.add_argument("--env", default=env_kind, choices=("omni", "image", "panorama"), dest="env_kind")
     p.add_argument("--unwarp", action="store_const", const="panorama", dest="env_kind", help="same as --env panorama")
     p.add_argument("--demos", type=int, default=None, help="oracle demonstration frames to seed the buffer (preset default)")
+    p.add_argument("--pretrain", type=int, default=None, help="updates on the demonstrations alone before collection (DQfD)")
     p.add_argument("--guided", type=float, default=None, help="initial probability of guided (oracle) exploration")
     p.add_argument("--margin", type=float, default=None, help="weight of the expert margin loss (0: off)")
     p.add_argument("--frames", type=int, default=None, help="override the preset's total frames")
@@ -84,7 +85,8 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
         sys.exit(f"--threads must be >= 0, got {args.threads}")
     if args.threads:
         torch.set_num_threads(args.threads)
-    overrides = {k: v for k, v in (("demo_frames", args.demos), ("total_frames", args.frames), ("expert_margin", args.margin)) if v is not None}
+    overrides = {k: v for k, v in (("demo_frames", args.demos), ("total_frames", args.frames), ("expert_margin", args.margin),
+                                           ("pretrain_updates", args.pretrain)) if v is not None}
     if args.guided is not None:
         overrides["guided"] = (args.guided, min(args.guided, PRESETS[args.preset].guided[1]))
     preset = get_preset(args.preset, **overrides)
@@ -158,14 +160,6 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
             "observation": {"crop_size": preset.crop_size, "extra_dim": getattr(net, "extra_dim", 0)},
         })
 
-    # optional DQfD-style seeding: the oracle's transitions fill the buffer before training
-    if preset.demo_frames and not args.resume:
-        oracle = GreedyIoUPolicy(env)
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
-            demos = env.rollout(preset.demo_frames // env.num_envs + 1, oracle, break_when_any_done=False)
-        demos.set("expert_action", demos.get("action"))
-        buffer.extend(replay_view(demos.reshape(-1))[: preset.demo_frames])
-
     def update(batch) -> dict:
         """One Double-DQN step, then (alternately, as in the paper) one classifier step."""
         out = {}
@@ -193,6 +187,18 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
             out["classification_loss"], out["cls_accuracy"] = c["loss_classification"].item(), c["accuracy"].item()
         out["dqn_loss"] = loss_td["loss"].item()
         return out
+
+    # optional DQfD-style seeding: the oracle's transitions fill the buffer before training
+    if preset.demo_frames and not args.resume:
+        oracle = GreedyIoUPolicy(env)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            demos = env.rollout(preset.demo_frames // env.num_envs + 1, oracle, break_when_any_done=False)
+        demos.set("expert_action", demos.get("action"))
+        buffer.extend(replay_view(demos.reshape(-1))[: preset.demo_frames])
+        # DQfD's pre-training phase: learn from the demonstrations alone before acting
+        for _ in tqdm(range(preset.pretrain_updates), desc="pre-training on demonstrations", unit="update", disable=not show):
+            update(buffer.sample().to(args.device))
+            updates += 1
 
     def run_eval(images: int) -> dict:
         eval_set = first_images(test_set, images)

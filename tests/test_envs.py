@@ -198,8 +198,37 @@ def test_partial_reset_only_touches_masked_slots(cam):
     assert (after["step_count"][mask] == 0).all() and (before["step_count"][mask] == 3).all()
     assert not torch.equal(after["box"][mask], before["box"][mask])  # fresh random starts
     assert torch.equal(env.images[mask], images[after["image_index"][mask]])
+    # the reset slots' observation (computed for those slots only, with the start's overlap reused)
+    # equals a fresh observation of every slot, and its IoU equals the geometry module's
+    full = env._observe()
+    for k in ("pixels", "iou", "person_coverage", "target_box", "crop_bounds"):
+        assert torch.allclose(after[k][mask].float(), full[k][mask].float(), atol=1e-5), k
+    for i in mask.nonzero().flatten().tolist():
+        j = int(after["image_index"][i])
+        ious = box_iou(cam, after["box"][i].double().expand(int(valid[j].sum()), 5), gt[j][valid[j]].double())
+        assert after["iou"][i, 0].item() == pytest.approx(ious.max().item(), abs=2e-3)
     nxt, _ = act(env, after, [2] * 4)
     assert nxt["step_count"][:, 0].tolist() == [1, 4, 1, 4]
+
+
+def test_crop_rectangles_matches_kornia_crop_and_resize():
+    kornia = pytest.importorskip("kornia")
+    from omnidrl.envs.base import crop_rectangles
+
+    g = torch.Generator().manual_seed(0)
+    images = torch.rand(5, 3, 60, 80, generator=g) * 255
+    u0, v0 = torch.rand(5, generator=g) * 40, torch.rand(5, generator=g) * 30
+    rects = torch.stack((u0, v0, u0 + 5 + torch.rand(5, generator=g) * 35, v0 + 5 + torch.rand(5, generator=g) * 25), -1)
+    quad = rects[:, [[0, 1], [2, 1], [2, 3], [0, 3]]]  # (N, 4, 2): tl, tr, br, bl
+    expected = kornia.geometry.transform.crop_and_resize(images, quad, (17, 17), align_corners=True)
+    assert (crop_rectangles(images, rects, 17) - expected).abs().max() < 1e-2
+    # by slot: crops of images[slots] without gathering them
+    slots = torch.tensor([4, 1, 1])
+    assert torch.allclose(crop_rectangles(images, rects[:3], 17, slots), crop_rectangles(images[slots], rects[:3], 17), atol=1e-5)
+    # corners of the crop are the rectangle's corner pixels
+    r = torch.tensor([[10.0, 5.0, 30.0, 25.0]])
+    c = crop_rectangles(images[:1], r, 9)
+    assert torch.allclose(c[0, :, 0, 0], images[0, :, 5, 10]) and torch.allclose(c[0, :, -1, -1], images[0, :, 25, 30])
 
 
 class FixedActions:

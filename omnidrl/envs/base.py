@@ -48,7 +48,7 @@ from torch import Tensor
 from torchrl.data import Bounded, Categorical, Composite, OneHot, Unbounded
 from torchrl.envs import EnvBase
 
-__all__ = ["BoxSearchEnv", "NUM_ACTIONS", "TRIGGER"]
+__all__ = ["BoxSearchEnv", "NUM_ACTIONS", "TRIGGER", "crop_rectangles", "sample_grid"]
 
 NUM_ACTIONS = 9
 TRIGGER = 8
@@ -155,6 +155,7 @@ class BoxSearchEnv(EnvBase):
         self.rng.manual_seed(0 if seed is None else seed)
         self._eval_counter = 0
         self._eval_pairs: Tensor | None = None
+        self._start_target: tuple[Tensor, Tensor, Tensor] | None = None
         n, p = num_envs, gt_boxes.shape[1]
         h, w = images.shape[-2:]
         dev = self.device
@@ -195,9 +196,10 @@ class BoxSearchEnv(EnvBase):
         """IoU (len(slots), ..., P) of boxes (len(slots), ..., D) with every person of those slots' images."""
         return self.pairwise_overlap(box, slots)[0]
 
-    def crop(self, box: Tensor, images: Tensor) -> tuple[Tensor, Tensor]:
+    def crop(self, box: Tensor, images: Tensor, slots: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """The crops (n, 3, S, S) float in [0, 255] of boxes (n, D) in float images (n, 3, H, W),
-        and their pixel bounds (n, 4)."""
+        and their pixel bounds (n, 4). With ``slots`` (n,), box ``i`` is cropped from
+        ``images[slots[i]]`` (see :func:`sample_grid`)."""
         raise NotImplementedError
 
     def normalise_box(self, box: Tensor) -> Tensor:
@@ -257,39 +259,46 @@ class BoxSearchEnv(EnvBase):
     def _target(self, box: Tensor, slots: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """IoU (n,) with, and index (n,) of, the best-overlapping unfound person of each slot,
         and the largest coverage (n,) of any unfound person."""
-        iou, coverage = self.pairwise_overlap(box, slots)
+        return self._target_from(*self.pairwise_overlap(box, slots), slots)
+
+    def _target_from(self, iou: Tensor, coverage: Tensor, slots: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """:meth:`_target` from the slots' pairwise IoUs and coverages (n, P)."""
         usable = self.data_valid[self.image_index[slots]] & ~self.found[slots]
         iou = torch.where(usable, iou, torch.full_like(iou, -1.0))
         best, idx = iou.max(-1)
         coverage = torch.where(usable, coverage, torch.zeros_like(coverage)).amax(-1)
         return best.clamp_min(0.0), idx, coverage
 
-    def _start_boxes(self, slots: Tensor) -> Tensor:
+    def _start_boxes(self, slots: Tensor) -> tuple[Tensor, tuple[Tensor, Tensor, Tensor] | None]:
+        """Start boxes (n, D) of the slots and, when it was computed on the way, their :meth:`_target`."""
         n = slots.numel()
         starts = self.test_starts().to(self.device)
         if self.mode == "eval":
-            return starts[self.start_index[slots]]
+            return starts[self.start_index[slots]], None
         k = starts.shape[0]
         # a jittered copy of every test start; most training episodes begin at one that holds
-        # part of a person (as the classifier's choice does at test time), the rest anywhere
+        # part of a person (as the classifier's choice does at test time), the rest anywhere.
+        # Candidate K (the last) is a random box; one overlap computation serves the choice
+        # and the chosen box's target.
         candidates = self.jitter(starts.repeat(n, 1)).reshape(n, k, -1)
-        coverage = self.pairwise_overlap(candidates, slots)[1]  # (n, K, P)
+        if self.train_start != "test":
+            candidates = torch.cat((candidates, self.random_boxes(n).to(self.device)[:, None]), 1)
+        iou, coverage = self.pairwise_overlap(candidates, slots)  # (n, K [+ 1], P)
         usable = self.data_valid[self.image_index[slots]][:, None, :]
-        holds = (torch.where(usable, coverage, torch.zeros_like(coverage)).amax(-1) >= self.positive_start_coverage)
+        holds = (torch.where(usable, coverage[:, :k], torch.zeros_like(coverage[:, :k])).amax(-1) >= self.positive_start_coverage)
         weights = torch.where(holds.any(-1, keepdim=True), holds.to(torch.float32), torch.ones_like(holds, dtype=torch.float32))
         positive = torch.multinomial(weights.cpu(), 1, generator=self.rng).squeeze(-1)
         anywhere = torch.randint(0, k, (n,), generator=self.rng)
         pick_positive = torch.rand(n, generator=self.rng) < self.positive_start_prob
         choice = torch.where(pick_positive, positive, anywhere).to(self.device)
         self.start_index[slots] = choice
-        chosen = candidates[torch.arange(n, device=self.device), choice]
-        if self.train_start == "test":
-            return chosen
-        rand = self.random_boxes(n).to(self.device)
         if self.train_start == "random":
-            return rand
-        pick = (torch.rand(n, generator=self.rng) < 0.25).to(self.device)[:, None]
-        return torch.where(pick, rand, chosen)
+            choice = torch.full_like(choice, k)
+        elif self.train_start == "mixed":
+            pick = (torch.rand(n, generator=self.rng) < 0.25).to(self.device)
+            choice = torch.where(pick, torch.full_like(choice, k), choice)
+        rows = torch.arange(n, device=self.device)
+        return candidates[rows, choice], self._target_from(iou[rows, choice], coverage[rows, choice], slots)
 
     def jitter(self, box: Tensor) -> Tensor:
         """Randomly perturbed copies of start boxes (n, D) (for training)."""
@@ -304,15 +313,13 @@ class BoxSearchEnv(EnvBase):
         every = slots is None
         idx_slots = torch.arange(self.num_envs, device=self.device) if every else slots
         box = self.box if every else self.box[slots]
-        crops, bounds = self.crop(self.box, self.images_float)
-        if not every:  # cropping every slot is cheaper than gathering the reset slots' float images
-            crops, bounds = crops[slots], bounds[slots]
+        crops, bounds = self.crop(box, self.images_float, None if every else slots)
         if target is None:
             target = self._target(box, idx_slots)
         iou, idx, coverage = target
         image_index = self.image_index[idx_slots]
         out = {
-            "pixels": crops.round().clamp(0, 255).to(torch.uint8),
+            "pixels": crops.clamp_(0, 255).add_(0.5).to(torch.uint8),  # round half up
             "box": box.clone(),
             "iou": iou[:, None].to(torch.float32),
             "person_coverage": coverage[:, None].to(torch.float32),
@@ -354,7 +361,8 @@ class BoxSearchEnv(EnvBase):
         self.found[slots] = False
         self.step_count[slots] = 0
         self.history[slots] = 0
-        self.box[slots] = self._start_boxes(slots).to(self.box.dtype)
+        box, self._start_target = self._start_boxes(slots)
+        self.box[slots] = box.to(self.box.dtype)
 
     def eval_pairs(self) -> Tensor:
         """(Q, 2) the (image index, start index) pairs walked by evaluation resets, in order."""
@@ -388,7 +396,10 @@ class BoxSearchEnv(EnvBase):
         if slots.numel():
             self._load_slots(slots)
         partial = mask is not None and getattr(self, "_last_obs", None) is not None
-        out = self._observe(slots=slots if partial else None)
+        target, self._start_target = self._start_target if slots.numel() else None, None
+        if target is not None and not partial and slots.numel() < self.num_envs:
+            target = None  # a first reset of some slots: every slot is observed, so every target is computed
+        out = self._observe(target, slots=slots if partial else None)
         false = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device)
         out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
         return out
@@ -424,7 +435,7 @@ class BoxSearchEnv(EnvBase):
                 self.inhibit(s, self.box[s])
             if trigger.any():
                 s = slots[trigger]
-                self.box[s] = self._start_boxes(s).to(self.box.dtype)
+                self.box[s] = self._start_boxes(s)[0].to(self.box.dtype)
             remaining = (self.data_valid[self.image_index] & ~self.found).any(-1)
             terminated = trigger & ~remaining
         truncated = (self.step_count.squeeze(-1) >= self.max_steps) & ~terminated
@@ -438,6 +449,46 @@ class BoxSearchEnv(EnvBase):
             }
         )
         return out
+
+
+def sample_grid(images: Tensor, grid: Tensor, slots: Tensor | None = None) -> Tensor:
+    """Bilinear samples (n, C, h, w) of ``images`` at the normalised ``grid`` (n, h, w, 2)
+    (``grid_sample``'s convention, ``align_corners=True``, zeros outside).
+
+    Without ``slots``, ``images`` is (n, C, H, W), one per grid. With ``slots`` (n,), grid
+    ``i`` samples ``images[slots[i]]``: one call per slot on a view, because gathering the
+    slots' images into a batch would copy every one of them (4.9 MB for a 640×640 image)
+    to read a few thousand pixels.
+    """
+    kw = dict(mode="bilinear", padding_mode="zeros", align_corners=True)
+    if slots is None:
+        return torch.nn.functional.grid_sample(images, grid, **kw)
+    if slots.numel() == 0:
+        return images.new_zeros(0, images.shape[1], *grid.shape[1:3])
+    return torch.cat(
+        [torch.nn.functional.grid_sample(images[s : s + 1], grid[i : i + 1], **kw) for i, s in enumerate(slots.tolist())]
+    )
+
+
+def crop_rectangles(images: Tensor, rects: Tensor, size: int, slots: Tensor | None = None) -> Tensor:
+    """Bilinear crops (N, C, size, size) of the pixel rectangles ``rects`` (N, 4) = (u0, v0, u1, v1)
+    (of ``images[slots]`` when ``slots`` is given, see :func:`sample_grid`).
+
+    The rectangle's corner pixel centres map to the crop's corner pixel centres
+    (``align_corners=True``), which is what ``kornia.geometry.transform.crop_and_resize``
+    gives for an axis-aligned quadrilateral (the tests compare the two); samples outside
+    the image are 0. The sampling grid is separable, so it is built directly rather than
+    by kornia's general perspective warp, which costs more than the sampling itself at
+    these sizes.
+    """
+    n, (h, w) = rects.shape[0], images.shape[-2:]
+    t = torch.linspace(0.0, 1.0, size, device=images.device, dtype=images.dtype)
+    rects = rects.to(images.dtype)
+    u = rects[:, 0:1] + t * (rects[:, 2:3] - rects[:, 0:1])  # (N, size)
+    v = rects[:, 1:2] + t * (rects[:, 3:4] - rects[:, 1:2])
+    gx = (2 * u / max(w - 1, 1) - 1)[:, None, :].expand(n, size, size)
+    gy = (2 * v / max(h - 1, 1) - 1)[:, :, None].expand(n, size, size)
+    return sample_grid(images, torch.stack((gx, gy), -1), slots)
 
 
 def evenly_spaced_angles(k: int, offset: float = 0.0) -> Tensor:

@@ -35,14 +35,13 @@ from __future__ import annotations
 
 import math
 
-import kornia
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
 from ..camera import UnifiedCamera
 from ..geometry import box_mask, check_boxes
-from .base import BoxSearchEnv
+from .base import BoxSearchEnv, crop_rectangles
 
 __all__ = ["ImageBoxEnv", "IMAGE_ACTION_NAMES"]
 
@@ -216,15 +215,12 @@ class ImageBoxEnv(BoxSearchEnv):
         union = w * h + gt_area - inter
         return inter / union.clamp_min(1e-6), (inter / gt_area.clamp_min(1e-6)).clamp_max(1.0)
 
-    def crop(self, box: Tensor, images: Tensor) -> tuple[Tensor, Tensor]:
+    def crop(self, box: Tensor, images: Tensor, slots: Tensor | None = None) -> tuple[Tensor, Tensor]:
         x, y, w, h = box.unbind(-1)
         u0, v0 = (x - w / 2).clamp_min(0), (y - h / 2).clamp_min(0)
         u1, v1 = (x + w / 2).clamp_max(self.image_width - 1), (y + h / 2).clamp_max(self.image_height - 1)
-        quad = torch.stack(
-            (torch.stack((u0, v0), -1), torch.stack((u1, v0), -1), torch.stack((u1, v1), -1), torch.stack((u0, v1), -1)), dim=1
-        )
-        crops = kornia.geometry.transform.crop_and_resize(images, quad, (self.crop_size, self.crop_size), align_corners=True)
-        return crops, torch.stack((u0, v0, u1, v1), -1)
+        rects = torch.stack((u0, v0, u1, v1), -1)
+        return crop_rectangles(images, rects, self.crop_size, slots), rects
 
     def normalise_box(self, box: Tensor) -> Tensor:
         W, H = self.image_width, self.image_height

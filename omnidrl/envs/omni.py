@@ -21,8 +21,9 @@ move that would leave a corner unimaged by the camera, or make the box wider tha
 ``max_angular_width`` around the axis, is refused (the box stays, the reward is 0).
 
 Observation ``pixels``: with ``crop_mode="enclosing"`` (the paper's I(·)) the axis-aligned
-rectangle enclosing the box's distorted outline, resized to S×S with kornia's
-``crop_and_resize``; with ``crop_mode="rectified"`` the box's 3D rectangle sampled on an
+rectangle enclosing the box's distorted outline, resized to S×S bilinearly
+(:func:`~omnidrl.envs.base.crop_rectangles`, equal to kornia's ``crop_and_resize`` of that
+rectangle); with ``crop_mode="rectified"`` the box's 3D rectangle sampled on an
 S×S lattice through the camera model (``grid_sample``), upright as seen from the axis.
 
 Starts: evaluation uses the paper's test start, ``start_rho`` near the camera centre with
@@ -36,14 +37,12 @@ from __future__ import annotations
 import math
 from typing import Sequence
 
-import kornia
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from ..camera import UnifiedCamera
 from ..geometry import box_corners, box_image_bounds, box_mask, box_overlap
-from .base import BoxSearchEnv, evenly_spaced_angles, parse_bounds
+from .base import BoxSearchEnv, crop_rectangles, evenly_spaced_angles, parse_bounds, sample_grid
 
 __all__ = ["OmniDetectionEnv", "OMNI_ACTION_NAMES"]
 
@@ -215,19 +214,14 @@ class OmniDetectionEnv(BoxSearchEnv):
         iou = inter / (area_box + area_gt - inter).clamp_min(1e-12)
         return iou, inter / area_gt.clamp_min(1e-12)
 
-    def crop(self, box: Tensor, images: Tensor) -> tuple[Tensor, Tensor]:
+    def crop(self, box: Tensor, images: Tensor, slots: Tensor | None = None) -> tuple[Tensor, Tensor]:
         s = self.crop_size
         bounds = box_image_bounds(self.camera, box)
         if self.crop_mode == "enclosing":
             u0, v0 = bounds[:, 0], bounds[:, 1]
             u1 = torch.maximum(bounds[:, 2], u0 + 1)
             v1 = torch.maximum(bounds[:, 3], v0 + 1)
-            quad = torch.stack(
-                (torch.stack((u0, v0), -1), torch.stack((u1, v0), -1), torch.stack((u1, v1), -1), torch.stack((u0, v1), -1)),
-                dim=1,
-            )
-            crops = kornia.geometry.transform.crop_and_resize(images, quad, (s, s), align_corners=True)
-            return crops, bounds
+            return crop_rectangles(images, torch.stack((u0, v0, u1, v1), -1), s, slots), bounds
         # rectified: rows from the top edge down, columns from the β+ side (viewer's left) to β−
         corners = box_corners(box)  # (N, 4, 3): x1, x2, x3, x4
         t = torch.linspace(0, 1, s, device=box.device)
@@ -240,8 +234,7 @@ class OmniDetectionEnv(BoxSearchEnv):
         grid = torch.stack(
             (2 * pix[..., 0] / (self.camera.width - 1) - 1, 2 * pix[..., 1] / (self.camera.height - 1) - 1), dim=-1
         )
-        crops = F.grid_sample(images, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-        return crops, bounds
+        return sample_grid(images, grid, slots), bounds
 
     def normalise_box(self, box: Tensor) -> Tensor:
         norm = lambda x, b: 2 * (x - b[0]) / (b[1] - b[0]) - 1  # noqa: E731

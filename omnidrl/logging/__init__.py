@@ -7,6 +7,7 @@ from .rerun_logger import (
     boxes3d,
     boxes3d_arrays,
     default_blueprint,
+    detection_blueprint,
     outline_strips,
 )
 

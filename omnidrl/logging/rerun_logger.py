@@ -72,6 +72,7 @@ __all__ = [
     "boxes3d",
     "boxes3d_arrays",
     "default_blueprint",
+    "detection_blueprint",
     "outline_strips",
 ]
 
@@ -175,6 +176,23 @@ def default_blueprint(env_index: int = 0) -> rrb.Blueprint:
             column_shares=[2, 2, 1.5],
         ),
         rrb.TimePanel(timeline="step"),
+        collapse_panels=True,
+    )
+
+
+def detection_blueprint() -> rrb.Blueprint:
+    """The layout of ``recipes/detect.py``: each frame with its outlines, and the room in 3D."""
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial2DView(origin="image/detect", name="frame"),
+            rrb.Spatial3DView(origin="world", name="room"),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="detect", name="detections per frame"),
+                rrb.TextLogView(origin="agent/detect", name="frames"),
+            ),
+            column_shares=[2, 2, 1],
+        ),
+        rrb.TimePanel(timeline="frame"),
         collapse_panels=True,
     )
 
@@ -524,6 +542,59 @@ class RerunLogger(Logger):
             raise TypeError(f"metrics must be a mapping of names to numbers, got {type(metrics).__name__}")
         for key, value in metrics.items():
             self.log_scalar(key if str(key).startswith("eval/") else f"eval/{key}", value, step)
+
+    # ------------------------------------------------------------------ detections (recipes/detect.py)
+    def log_detections(
+        self,
+        frame: int,
+        image: Tensor,
+        camera: UnifiedCamera,
+        boxes: Tensor,
+        scores: Sequence[float],
+        *,
+        name: str | None = None,
+        gt_boxes: Tensor | None = None,
+    ) -> None:
+        """One frame's detections: the image at ``image/detect/image``, the outlines at
+        ``image/detect/detections``, the 3D boxes at ``world/detect/detections`` and the floor
+        positions at ``world/detect/positions``, on the ``frame`` timeline (plus
+        ``image/detect/ground_truth`` and ``world/detect/ground_truth`` when given).
+
+        ``image`` (3, H, W) uint8, ``boxes`` (K, 5) world boxes, ``scores`` (K,).
+        """
+        self._check_open()
+        if int(frame) != frame or frame < 0:
+            raise ValueError(f"frame must be a non-negative integer, got {frame!r}")
+        if not isinstance(boxes, Tensor) or boxes.ndim != 2 or boxes.shape[-1] != 5:
+            raise ValueError(f"boxes must be a (K, 5) tensor of world boxes, got {getattr(boxes, 'shape', type(boxes).__name__)}")
+        if len(scores) != boxes.shape[0]:
+            raise ValueError(f"scores ({len(scores)}) must give one score per box ({boxes.shape[0]})")
+        self._use_camera(camera)
+        self._log_camera()
+        rec = self.experiment
+        rec.set_time("frame", sequence=int(frame))
+        rec.set_time("wall_time", duration=time.monotonic() - self._t0)
+        rec.log("image/detect/image", rr.Image(_hwc_uint8(image, "image")).compress(self.jpeg_quality))
+        if name is not None:
+            rec.log("agent/detect/frame", rr.TextLog(f"frame {frame}: {name}, {len(scores)} detection(s)", level="INFO"))
+        labels = [f"person {k} ({s:.2f})" for k, s in enumerate(scores)]
+        groups = [("detections", boxes, AGENT_COLOR, labels)]
+        if gt_boxes is not None:
+            groups.append(("ground_truth", gt_boxes, GROUND_TRUTH_COLOR, [f"person {k}" for k in range(len(gt_boxes))]))
+        for what, b, color, text in groups:
+            if len(b) == 0:
+                rec.log(f"image/detect/{what}", rr.Clear(recursive=False))
+                rec.log(f"world/detect/{what}", rr.Clear(recursive=False))
+                continue
+            b = b.detach().to("cpu", torch.float64)
+            rec.log(f"image/detect/{what}", rr.LineStrips2D(outline_strips(self._camera, b, self.outline_samples), colors=color, labels=text, radii=1.0))
+            rec.log(f"world/detect/{what}", boxes3d(b, self.box_thickness, color=color, labels=text))
+        feet = np.stack((boxes[:, 0].double().cpu().numpy() * np.cos(boxes[:, 1].double().cpu().numpy()),
+                         boxes[:, 0].double().cpu().numpy() * np.sin(boxes[:, 1].double().cpu().numpy()),
+                         np.zeros(len(boxes))), -1) if len(boxes) else np.zeros((0, 3))
+        rec.log("world/detect/positions", rr.Points3D(feet, colors=AGENT_COLOR, radii=0.06, labels=labels))
+        self.log_scalar("detect/detections", float(len(scores)), None)
+        self._maybe_flush()
 
     # ------------------------------------------------------------------ per environment step
     def log_env_step(

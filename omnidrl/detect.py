@@ -1,0 +1,317 @@
+"""Detecting every person in omnidirectional frames with a trained agent, and reading frames.
+
+:class:`Detector` runs a trained agent on a batch of frames (no ground truth):
+
+1. **Starts.** The K start boxes of :class:`~omnidrl.envs.OmniDetectionEnv` (six in the
+   paper) are scored by the classification branch (multi-task agents); the agent runs from
+   every start scored at least ``select_threshold`` (in the first round, also from each
+   frame's best start, as the paper's test protocol does). Agents without a classifier run
+   from every start.
+2. **Runs.** Each run takes at most ``max_steps`` actions; a run that ends with a trigger
+   proposes its box.
+3. **Scores.** A proposal's score is the classifier's P(pedestrian) of the crop of its final
+   box (multi-task agents) or the logistic of the trigger's Q-value (others).
+4. **Merging.** Proposals of one frame are merged greedily by score: a proposal whose IoU
+   (:func:`omnidrl.geometry.box_iou`, the paper's IoU of projected regions) with an
+   already kept detection exceeds ``merge_iou`` is a duplicate and dropped.
+5. **Inhibition of return.** The region of every new detection is blacked out and steps 1–4
+   run again (``rounds`` in all), looking for people the first round missed; a round that
+   adds nothing ends the search early.
+
+All frames of a batch are searched at once, in one batched environment. A detection holds
+the world box ``(ρ, β, z, w, h)`` (see :mod:`omnidrl.geometry`), the floor position
+``x = ρ cos β, y = ρ sin β`` of the person's feet, the score and the closed image outline in
+pixels (:func:`omnidrl.geometry.box_outline`).
+
+:func:`read_frames` reads an image file, a folder of images or a video file with OpenCV.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import Tensor
+
+from .envs import OmniDetectionEnv
+from .evaluation import run_pairs, score_starts
+from .geometry import box_iou, box_mask, box_outline
+
+__all__ = ["Detection", "Detector", "read_frames", "IMAGE_SUFFIXES", "VIDEO_SUFFIXES", "FrameError"]
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
+
+
+class FrameError(ValueError):
+    """A frame source that cannot be read, or a frame that does not fit the calibration."""
+
+
+@dataclass
+class Detection:
+    """One detected person. ``box`` is the world box (ρ, β, z, w, h), metres and radians."""
+
+    box: tuple[float, float, float, float, float]
+    score: float
+    outline: np.ndarray = field(repr=False)  # (L, 2) pixels, the closed distorted outline
+    search_round: int = 0  # the round (of inhibition of return) that found it
+
+    @property
+    def position(self) -> tuple[float, float]:
+        """(x, y) on the floor, metres: where the person stands (the box's bottom centre)."""
+        rho, beta = self.box[0], self.box[1]
+        return rho * math.cos(beta), rho * math.sin(beta)
+
+    def to_json(self) -> dict:
+        x, y = self.position
+        rho, beta, z, w, h = self.box
+        return {
+            "x": round(x, 4), "y": round(y, 4), "rho": round(rho, 4), "beta": round(beta, 5), "z": round(z, 4),
+            "width": round(w, 4), "height": round(h, 4), "score": round(self.score, 5), "round": self.search_round,
+            "outline": np.round(self.outline, 2).tolist(),
+        }
+
+
+class Detector:
+    """Find every person in batches of frames with a trained agent (see the module docstring).
+
+    Args:
+        camera: the frames' calibration (a :class:`~omnidrl.camera.UnifiedCamera`).
+        policy: the greedy agent (``pixels`` and the env's extra inputs → one-hot ``action``,
+            ``action_value``), e.g. :func:`omnidrl.training.make_actor`.
+        scorer: P(pedestrian) (N,) of a TensorDict of crops (``pixels``), e.g.
+            :func:`omnidrl.training.classifier_scorer`; None for agents without a classifier.
+        env_options: keyword arguments of :class:`~omnidrl.envs.OmniDetectionEnv` the agent
+            was trained with (crop_size, crop_mode, history_length, box_features, max_steps).
+        select_threshold: a start runs when its score is at least this.
+        merge_iou: proposals overlapping a kept detection by more than this are duplicates.
+        rounds: searches per frame (with inhibition of return between them), >= 1.
+        min_score: proposals scoring below this are dropped.
+        num_envs: environment slots (runs searched at once).
+    """
+
+    def __init__(
+        self,
+        camera,
+        policy: Callable[[TensorDictBase], TensorDictBase],
+        scorer: Callable[[TensorDictBase], Tensor] | None = None,
+        *,
+        env_options: dict | None = None,
+        select_threshold: float = 0.5,
+        merge_iou: float = 0.3,
+        rounds: int = 2,
+        min_score: float = 0.0,
+        num_envs: int = 64,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        if int(rounds) != rounds or rounds < 1:
+            raise ValueError(f"rounds must be an integer >= 1, got {rounds!r}")
+        for name, value in (("select_threshold", select_threshold), ("merge_iou", merge_iou), ("min_score", min_score)):
+            if not (isinstance(value, (int, float)) and 0.0 <= value <= 1.0):
+                raise ValueError(f"{name} must be a number in [0, 1], got {value!r}")
+        if int(num_envs) != num_envs or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        self.camera = camera
+        self.policy = policy
+        self.scorer = scorer
+        self.env_options = dict(env_options or {})
+        self.select_threshold = float(select_threshold)
+        self.merge_iou = float(merge_iou)
+        self.rounds = int(rounds)
+        self.min_score = float(min_score)
+        self.num_envs = int(num_envs)
+        self.device = torch.device(device)
+        self._iou_camera = camera.to("cpu", torch.float64)
+        self.net_evals = 0  # policy and classifier forward passes (per crop) so far
+        self.config: dict = {}
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike, camera, *, device: str | torch.device = "cpu", **kwargs) -> "Detector":
+        """The agent of a training recipe's ``checkpoint.pt`` with its crop and episode settings.
+
+        Raises :class:`FileNotFoundError` for a missing file and :class:`ValueError` naming the
+        file for one that is not a checkpoint, was trained on another environment, or does not
+        fit the network its own configuration describes.
+        """
+        from .training import classifier_scorer, get_preset, load_checkpoint, make_actor, make_classifier, make_network
+
+        state = load_checkpoint(path)
+        try:
+            config = state["config"]
+            kind, network = config["env"], config["network"]
+            fields = {k: (tuple(v) if isinstance(v, list) else v) for k, v in config["preset"].items()}
+            preset = get_preset(fields.pop("name")).replace(**fields)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{path}: not a checkpoint of an OmniDRL training recipe ({type(exc).__name__}: {exc})") from None
+        if kind != "omni":
+            raise ValueError(f"{path}: the agent was trained on the {kind!r} environment (pixel boxes); detection needs a "
+                             "world-box agent trained on the 'omni' environment (multitask_ddqn.py or ddqn.py)")
+        options = dict(crop_size=preset.crop_size, crop_mode=preset.crop_mode, history_length=preset.history_length,
+                       box_features=preset.box_features, max_steps=preset.max_steps)
+        detector = cls(camera, None, None, env_options=options, device=device, **kwargs)
+        probe = detector._env(torch.zeros(1, 3, camera.height, camera.width, dtype=torch.uint8))
+        net = make_network(network, probe, preset)
+        try:
+            net.load_state_dict(state["network"])
+        except (RuntimeError, KeyError) as exc:
+            raise ValueError(f"{path}: its weights do not fit a {network} network for {preset.crop_size}x{preset.crop_size} "
+                             f"crops with these inputs ({str(exc).splitlines()[0]})") from None
+        net.to(detector.device).eval()
+        detector.policy = make_actor(net, probe)
+        detector.scorer = classifier_scorer(make_classifier(net)) if network == "multitask" else None
+        detector.config = config
+        return detector
+
+    # ------------------------------------------------------------------ pieces
+    def _env(self, frames: Tensor) -> OmniDetectionEnv:
+        b = frames.shape[0]
+        return OmniDetectionEnv(
+            self.camera, frames, torch.zeros(b, 1, 5), torch.zeros(b, 1, dtype=torch.bool), mode="eval",
+            num_envs=self.num_envs, device=self.device, **self.env_options,
+        )
+
+    def _pairs(self, scores: Tensor, first_round: bool) -> Tensor:
+        """(image, start) pairs to run, from start scores (B, K)."""
+        b, k = scores.shape
+        if self.scorer is None:
+            keep = torch.ones(b, k, dtype=torch.bool)
+        else:
+            keep = scores >= self.select_threshold
+            if first_round:
+                keep[torch.arange(b), scores.argmax(1)] = True
+        img, start = keep.nonzero(as_tuple=True)
+        return torch.stack((img, start), -1)
+
+    def _proposal_scores(self, env: OmniDetectionEnv, boxes: Tensor, images: Tensor, confidence: Tensor) -> Tensor:
+        if self.scorer is None:
+            return torch.sigmoid(confidence.nan_to_num(0.0))
+        frames = env.data_images.to(torch.float32)
+        crops, _ = env.crop(boxes.to(env.device, torch.float32), frames, images.to(env.device))
+        td = TensorDict({"pixels": crops.clamp_(0, 255).add_(0.5).to(torch.uint8)}, batch_size=[boxes.shape[0]], device=env.device)
+        self.net_evals += boxes.shape[0]
+        return self.scorer(td).reshape(-1).float().cpu()
+
+    # ------------------------------------------------------------------ the search
+    @torch.no_grad()
+    def detect(self, frames: Tensor) -> list[list[Detection]]:
+        """Detections of every frame of ``frames`` (B, 3, H, W) uint8, best score first."""
+        if not isinstance(frames, Tensor) or frames.dtype != torch.uint8 or frames.ndim != 4 or frames.shape[1] != 3:
+            got = f"{frames.dtype} {tuple(frames.shape)}" if isinstance(frames, Tensor) else type(frames).__name__
+            raise ValueError(f"frames must be a uint8 tensor (B, 3, H, W), got {got}")
+        if tuple(frames.shape[-2:]) != (self.camera.height, self.camera.width):
+            raise FrameError(
+                f"frames are {frames.shape[-1]}x{frames.shape[-2]} pixels but the calibration is for "
+                f"{self.camera.width}x{self.camera.height}"
+            )
+        frames = frames.clone()
+        b = frames.shape[0]
+        found: list[list[Detection]] = [[] for _ in range(b)]
+        kept_boxes: list[list[Tensor]] = [[] for _ in range(b)]
+        for r in range(self.rounds):
+            env = self._env(frames)
+            scores = score_starts(env, self.scorer, b)
+            if self.scorer is not None:
+                self.net_evals += b * env.num_starts
+            pairs = self._pairs(scores, first_round=r == 0)
+            if pairs.numel() == 0:
+                break
+            res = run_pairs(env, self.policy, pairs)
+            self.net_evals += int(res["steps"].sum())
+            hit = res["triggered"]
+            if not hit.any():
+                break
+            boxes, images = res["box"][hit], pairs[hit, 0]
+            score = self._proposal_scores(env, boxes, images, res["confidence"][hit])
+            new_any = False
+            for i in torch.argsort(-score, stable=True).tolist():
+                s = float(score[i])
+                if s < self.min_score:
+                    continue
+                img, box = int(images[i]), boxes[i].to(torch.float64)
+                if kept_boxes[img]:
+                    ious = box_iou(self._iou_camera, box.expand(len(kept_boxes[img]), 5), torch.stack(kept_boxes[img]))
+                    if float(ious.max()) > self.merge_iou:
+                        continue
+                kept_boxes[img].append(box)
+                outline = box_outline(self._iou_camera, box[None])[0].numpy()
+                found[img].append(Detection(tuple(float(v) for v in box), s, np.concatenate((outline, outline[:1])), r))
+                new_any = True
+                if r + 1 < self.rounds:  # inhibition of return: the next round does not see this person
+                    mask = box_mask(self._iou_camera, box).to(frames.device)
+                    frames[img][:, mask] = 0
+            if not new_any:
+                break
+        for dets in found:
+            dets.sort(key=lambda d: -d.score)
+        return found
+
+
+# ---------------------------------------------------------------------- frames
+def _frame_tensor(bgr: np.ndarray) -> Tensor:
+    import cv2
+
+    if bgr.ndim == 2:
+        bgr = cv2.cvtColor(bgr, cv2.COLOR_GRAY2BGR)
+    elif bgr.shape[2] == 4:
+        bgr = cv2.cvtColor(bgr, cv2.COLOR_BGRA2BGR)
+    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).contiguous()
+
+
+def read_frames(source: str | os.PathLike) -> Iterator[tuple[str, Tensor]]:
+    """Frames ``(name, (3, H, W) uint8 RGB)`` of an image file, a folder of images (sorted by
+    name) or a video file; video frames are named ``<file>#<index>``.
+
+    Raises :class:`FileNotFoundError` for a missing path and :class:`FrameError` for an
+    unreadable image, a folder without images or a video with no readable frame (checked
+    before the first frame is yielded).
+    """
+    import cv2
+
+    path = Path(source)
+    if not path.exists():
+        raise FileNotFoundError(f"input not found: {path}")
+    if path.is_dir():
+        files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+        if not files:
+            raise FrameError(f"{path}: no image files ({', '.join(IMAGE_SUFFIXES)}) in this folder")
+        return _read_images(files)
+    if path.suffix.lower() in IMAGE_SUFFIXES:
+        return _read_images([path])
+    capture = cv2.VideoCapture(str(path))
+    ok, first = capture.read() if capture.isOpened() else (False, None)
+    if not ok or first is None:
+        capture.release()
+        kind = "video" if path.suffix.lower() in VIDEO_SUFFIXES else "image or video"
+        raise FrameError(f"{path}: not a readable {kind} (OpenCV could not decode a single frame)")
+    return _read_video(path, capture, first)
+
+
+def _read_images(files: list[Path]) -> Iterator[tuple[str, Tensor]]:
+    import cv2
+
+    for f in files:
+        image = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        if image is None:
+            raise FrameError(f"{f}: not a readable image")
+        if image.dtype != np.uint8:
+            image = cv2.convertScaleAbs(image, alpha=255.0 / max(float(image.max()), 1.0))
+        yield str(f), _frame_tensor(image)
+
+
+def _read_video(path: Path, capture, first: np.ndarray) -> Iterator[tuple[str, Tensor]]:
+    try:
+        frame, index = first, 0
+        while frame is not None:
+            yield f"{path}#{index}", _frame_tensor(frame)
+            ok, frame = capture.read()
+            frame = frame if ok else None
+            index += 1
+    finally:
+        capture.release()

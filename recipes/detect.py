@@ -1,0 +1,168 @@
+"""Detect every person in omnidirectional images or video with a trained agent.
+
+    python recipes/detect.py --checkpoint logs/multitask_ddqn-quick-s0/checkpoint.pt \\
+        --input footage.mp4 --calibration calibration.yaml
+    python recipes/detect.py --checkpoint ... --input frames/ --calibration calib_results.txt
+    python recipes/detect.py --checkpoint ... --data synth-multi     # a dataset: also precision, recall, AP
+
+Writes, under ``--out`` (default ``logs/detect-<input>``): ``detections.jsonl`` (one line
+per frame, flushed as it goes: every person's floor position x, y, ρ, β, box size, score
+and image outline), ``detections.rrd`` (Rerun: outlines over each frame, boxes in 3D) and
+``metrics.json`` (frames per second; with ``--data``, precision, recall and AP at IoU 0.5).
+See :mod:`omnidrl.detect` for the search (starts, merging, inhibition of return).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from itertools import islice
+from pathlib import Path
+
+import torch
+from tqdm.auto import tqdm
+
+from omnidrl.camera import CalibrationError, load_calibration
+from omnidrl.detect import Detector, FrameError, read_frames
+from omnidrl.evaluation import multi_person_metrics
+from omnidrl.geometry import box_iou
+from omnidrl.logging import RerunLogger, detection_blueprint
+from omnidrl.training import write_json
+
+
+def parse_args(argv) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--checkpoint", required=True, help="checkpoint.pt of a world-box agent (multitask_ddqn.py, ddqn.py)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--input", help="an image, a folder of images or a video file")
+    src.add_argument("--data", help="a dataset (built-in name or folder): detect on its images and score against its people")
+    p.add_argument("--calibration", help="the camera's calibration (YAML of omnidrl/OpenCV omnidir); needed with --input")
+    p.add_argument("--split", default="test", help="with --data: the split to use ('all' for every image)")
+    p.add_argument("--images", type=int, default=0, help="only the first N frames (0: all)")
+    p.add_argument("--out", default=None, help="output folder (default logs/detect-<input name>)")
+    p.add_argument("--batch", type=int, default=8, help="frames searched at once")
+    p.add_argument("--rounds", type=int, default=2, help="searches per frame, with inhibition of return between them")
+    p.add_argument("--merge-iou", type=float, default=0.3, help="proposals overlapping a detection more than this are merged")
+    p.add_argument("--select-threshold", type=float, default=0.5, help="classifier score a start needs to be searched")
+    p.add_argument("--min-score", type=float, default=0.0, help="drop detections scoring below this")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's choice)")
+    p.add_argument("--no-record", action="store_true", help="do not write the Rerun recording")
+    p.add_argument("--rerun-spawn", action="store_true", help="also open the Rerun viewer")
+    p.add_argument("--rerun-connect", default=None, metavar="URL", help="also stream to a running Rerun viewer")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    if args.input and not args.calibration:
+        p.error("--input needs --calibration (the camera's calibration file)")
+    for name in ("batch", "rounds"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name} must be >= 1")
+    if args.images < 0 or args.threads < 0:
+        p.error("--images and --threads must be >= 0")
+    return args
+
+
+def dataset_frames(data: str, split: str, show: bool):
+    """Camera, frames iterator and ground-truth list of a dataset's split."""
+    from omnidrl.data import get_dataset
+
+    dataset = get_dataset(data, progress=show)
+    part = dataset if split == "all" else dataset.split(split)
+    if len(part) == 0:
+        raise ValueError(f"the {split!r} split of {data} has no images")
+    boxes, valid = part.boxes()
+    truth = [boxes[i][valid[i]] for i in range(len(part))]
+    frames = ((str(part.image_path(i)), part.load_image(i)) for i in range(len(part)))
+    return part.camera, frames, truth, len(part)
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    show = not args.no_progress
+    out = Path(args.out or f"logs/detect-{Path(args.input or args.data).stem or 'frames'}")
+
+    # the camera, the frames, and (for a dataset) the people to score against
+    truth = None
+    try:
+        if args.data:
+            camera, frames, truth, total = dataset_frames(args.data, args.split, show)
+        else:
+            camera = load_calibration(args.calibration)
+            frames, total = read_frames(args.input), None
+        detector = Detector.from_checkpoint(args.checkpoint, camera, device=args.device, rounds=args.rounds,
+                                            merge_iou=args.merge_iou, select_threshold=args.select_threshold,
+                                            min_score=args.min_score, num_envs=min(64, 6 * args.batch))
+    except (FileNotFoundError, ValueError, CalibrationError) as exc:
+        sys.exit(f"error: {exc}")
+    if args.images:
+        frames, total = islice(frames, args.images), min(total or args.images, args.images)
+
+    out.mkdir(parents=True, exist_ok=True)
+    logger = None
+    if not args.no_record:
+        logger = RerunLogger(out.name, out.parent, spawn=args.rerun_spawn, connect=args.rerun_connect,
+                             file_name="detections.rrd", blueprint=detection_blueprint())
+    iou_camera = camera.to("cpu", torch.float64)
+    results, count, people, start = [], 0, 0, time.perf_counter()
+    bar = tqdm(total=total, desc="detecting", unit="frame", disable=not show)
+    status = 0
+    with open(out / "detections.jsonl", "w", encoding="utf-8") as jsonl:
+        try:
+            while True:
+                batch = list(islice(frames, args.batch))
+                if not batch:
+                    break
+                names = [n for n, _ in batch]
+                for n, f in batch:
+                    if tuple(f.shape[-2:]) != (camera.height, camera.width):
+                        raise FrameError(f"{n}: the frame is {f.shape[-1]}x{f.shape[-2]} pixels but the calibration is for "
+                                         f"{camera.width}x{camera.height}")
+                images = torch.stack([f for _, f in batch])
+                for k, dets in enumerate(detector.detect(images)):
+                    line = {"frame": count, "source": names[k], "detections": [d.to_json() for d in dets]}
+                    jsonl.write(json.dumps(line) + "\n")
+                    jsonl.flush()
+                    boxes = torch.tensor([d.box for d in dets], dtype=torch.float64).reshape(-1, 5)
+                    scores = torch.tensor([d.score for d in dets], dtype=torch.float64)
+                    results.append((boxes, scores))
+                    if logger is not None:
+                        gt = truth[count] if truth is not None else None
+                        logger.log_detections(count, images[k], camera, boxes, scores.tolist(), name=names[k], gt_boxes=gt)
+                    count += 1
+                    people += len(dets)
+                bar.update(len(batch))
+                bar.set_postfix(people=people)
+        except FrameError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            status = 1
+        except KeyboardInterrupt:
+            print(f"\ninterrupted after {count} frame(s)", file=sys.stderr)
+            status = 130
+        finally:
+            bar.close()
+            if logger is not None:
+                logger.close()
+    elapsed = time.perf_counter() - start
+    metrics = {"frames": count, "detections": people, "seconds": elapsed, "frames_per_s": count / elapsed if elapsed else 0.0,
+               "net_evals_per_frame": detector.net_evals / max(count, 1), "checkpoint": str(args.checkpoint),
+               "input": args.input or f"{args.data}:{args.split}", "device": args.device, "batch": args.batch,
+               "rounds": args.rounds, "merge_iou": args.merge_iou}
+    if truth is not None and count:
+        scored = multi_person_metrics(results, truth[:count], lambda a, b: box_iou(iou_camera, a, b), iou_threshold=0.5)
+        metrics.update(scored)
+        print(f"precision {scored['precision']:.3f}  recall {scored['recall']:.3f}  AP50 {scored['ap50']:.3f}  "
+              f"({int(scored['true_positives'])} of {int(scored['people'])} people, {int(scored['detections'])} detections)")
+    write_json(out / "metrics.json", metrics)
+    print(f"{count} frame(s), {people} detection(s), {metrics['frames_per_s']:.2f} frames/s; wrote {out}/detections.jsonl"
+          + ("" if args.no_record else ", detections.rrd") + ", metrics.json")
+    if status:
+        sys.exit(status)
+    return metrics
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,300 @@
+"""The multi-person detector, its metrics (precision, recall, COCO AP), frame reading and recipes/detect.py."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from omnidrl.camera import UnifiedCamera, look_down_pose, save_calibration
+from omnidrl.detect import Detector, FrameError, read_frames
+from omnidrl.envs import NUM_ACTIONS, TRIGGER, OmniDetectionEnv
+from omnidrl.envs.oracle import GreedyIoUPolicy
+from omnidrl.evaluation import average_precision, match_detections, multi_person_metrics
+from omnidrl.geometry import box_iou, box_mask, box_outline
+from omnidrl.training import get_preset, make_network, save_checkpoint
+
+REPO = Path(__file__).resolve().parents[1]
+SIZE = 128
+PEOPLE = [(2.0, 0.5, 0.0, 0.6, 1.7), (2.4, -2.0, 0.0, 0.6, 1.7), (1.8, 2.6, 0.0, 0.6, 1.7)]
+
+
+@pytest.fixture(scope="module")
+def cam():
+    f = 0.375 * SIZE
+    return UnifiedCamera.from_opencv([[f, 0, SIZE / 2], [0, f, SIZE / 2], [0, 0, 1]], [0, 0, 0, 0], 0.9, (SIZE, SIZE), look_down_pose(1.3))
+
+
+def painted(cam, people) -> torch.Tensor:
+    img = torch.full((3, SIZE, SIZE), 60, dtype=torch.uint8)
+    for box in people:
+        m = box_mask(cam, torch.tensor(box, dtype=torch.float64))
+        img[0][m], img[1][m] = 220, 40
+    return img
+
+
+# ---------------------------------------------------------------------- metrics
+def test_average_precision_by_hand():
+    # 3 people; ranked detections TP, FP, TP: precision 1 at recall 1/3, 2/3 at recall 2/3, recall 1 never reached.
+    # 101 recall points: r <= 0.33 (34 points) -> 1, 0.34..0.66 (33 points) -> 2/3, 0.67..1 (34) -> 0
+    scores = torch.tensor([0.9, 0.8, 0.7])
+    tp = torch.tensor([True, False, True])
+    assert average_precision(scores, tp, 3) == pytest.approx((34 + 33 * 2 / 3) / 101)
+    assert average_precision(scores[[2, 0, 1]], tp[[2, 0, 1]], 3) == pytest.approx((34 + 33 * 2 / 3) / 101)  # order-free
+    assert average_precision(torch.tensor([0.5, 0.4]), torch.tensor([True, True]), 2) == pytest.approx(1.0)
+    assert average_precision(torch.tensor([0.5]), torch.tensor([False]), 2) == 0.0
+    assert math.isnan(average_precision(torch.tensor([0.5]), torch.tensor([False]), 0))
+
+
+def test_match_detections_is_greedy_by_score_and_one_to_one():
+    ious = torch.tensor([[0.7, 0.0], [0.9, 0.6], [0.2, 0.3]])  # detection 1 scores best and takes person 0
+    tp = match_detections(torch.tensor([0.5, 0.9, 0.8]), ious, 0.5)
+    assert tp.tolist() == [False, True, False]  # 0 finds person 0 taken; 2 never reaches 0.5
+    tp = match_detections(torch.tensor([0.95, 0.9, 0.8]), ious, 0.5)
+    assert tp.tolist() == [True, True, False]  # 0 takes person 0, 1 falls back to person 1 (0.6)
+    assert match_detections(torch.zeros(0), torch.zeros(0, 2)).numel() == 0
+
+
+def test_multi_person_metrics_on_hand_built_images(cam):
+    gt = [torch.tensor(PEOPLE[:2], dtype=torch.float64), torch.zeros(0, 5, dtype=torch.float64)]
+    dets = [
+        (torch.tensor([PEOPLE[0], (4.0, 1.5, 0.0, 0.6, 1.7)], dtype=torch.float64), torch.tensor([0.9, 0.8])),
+        (torch.tensor([PEOPLE[2]], dtype=torch.float64), torch.tensor([0.7])),  # a person-free image: a false positive
+    ]
+    m = multi_person_metrics(dets, gt, lambda a, b: box_iou(cam, a, b))
+    assert m["people"] == 2 and m["detections"] == 3 and m["true_positives"] == 1
+    assert m["precision"] == pytest.approx(1 / 3) and m["recall"] == pytest.approx(0.5)
+    assert m["ap50"] == pytest.approx(51 / 101)  # precision 1 up to recall 0.5 (51 points), then nothing
+    with pytest.raises(ValueError, match="same images"):
+        multi_person_metrics(dets, gt[:1], lambda a, b: box_iou(cam, a, b))
+
+
+# ---------------------------------------------------------------------- the detector
+class TriggerAtOnce:
+    """Triggers at the start box, with trigger value q."""
+
+    def __init__(self, q: float = 0.0):
+        self.q = q
+
+    def __call__(self, td):
+        n = td.batch_size[0]
+        values = torch.zeros(n, NUM_ACTIONS)
+        values[:, TRIGGER] = self.q
+        td.set("action_value", values)
+        return td.set("action", torch.nn.functional.one_hot(torch.full((n,), TRIGGER), NUM_ACTIONS))
+
+
+def test_detector_proposals_outlines_and_duplicates(cam):
+    det = Detector(cam, TriggerAtOnce(q=2.0), None, env_options={"crop_size": 16}, merge_iou=0.3, rounds=2, num_envs=12)
+    frames = torch.stack([painted(cam, PEOPLE[:1]), painted(cam, [])])
+    found = det.detect(frames)
+    starts = OmniDetectionEnv(cam, frames, torch.zeros(2, 1, 5), torch.zeros(2, 1, dtype=torch.bool), mode="eval").test_starts()
+    neighbours = box_iou(cam, starts[0].double(), starts[1].double())
+    assert neighbours < 0.3  # so no start is a duplicate of another
+    for dets in found:
+        # every start triggers: six detections in round 0; round 1 proposes the same boxes again, all duplicates
+        assert len(dets) == 6 and {d.search_round for d in dets} == {0}
+        got = torch.tensor([d.box for d in dets], dtype=torch.float64)
+        assert torch.allclose(got[torch.argsort(got[:, 1])], starts.double()[torch.argsort(starts[:, 1])], atol=1e-6)
+        for d in dets:
+            assert d.score == pytest.approx(1 / (1 + math.exp(-2.0)), abs=1e-6)  # no classifier: logistic of Q(trigger)
+            ref = box_outline(cam, torch.tensor(d.box, dtype=torch.float64)[None])[0].numpy()
+            assert np.allclose(d.outline[:-1], ref) and np.allclose(d.outline[-1], d.outline[0])
+            x, y = d.position
+            assert (x, y) == pytest.approx((d.box[0] * math.cos(d.box[1]), d.box[0] * math.sin(d.box[1])))
+            j = d.to_json()
+            assert j["x"] == pytest.approx(x, abs=1e-4) and len(j["outline"]) == len(d.outline)
+    # merging: with merge_iou 0 every start overlapping a kept one is a duplicate (neighbours overlap a little)
+    det0 = Detector(cam, TriggerAtOnce(), None, env_options={"crop_size": 16}, merge_iou=0.0, rounds=1, num_envs=12)
+    assert len(det0.detect(frames[:1])[0]) < 6
+
+
+class OracleOnTruth:
+    """The greedy IoU oracle acting in the detector's ground-truth-free env through a twin env with the truth."""
+
+    def __init__(self, cam, truth):
+        self.cam, self.truth = cam, truth
+
+    def bind(self, detector):
+        make = detector._env
+
+        def env_with_truth(frames):
+            env = make(frames)
+            boxes = torch.zeros(frames.shape[0], 3, 5)
+            valid = torch.zeros(frames.shape[0], 3, dtype=torch.bool)
+            for i, people in enumerate(self.truth):
+                if people:
+                    boxes[i, : len(people)] = torch.tensor(people)
+                    valid[i, : len(people)] = True
+            boxes[~valid] = torch.tensor([1.0, 0.0, 0.0, 0.5, 1.0])
+            env.data_boxes, env.data_valid = boxes, valid
+            env.found = torch.zeros(env.num_envs, 3, dtype=torch.bool)
+            self.oracle = GreedyIoUPolicy(env)
+            return env
+
+        detector._env = env_with_truth
+        return detector
+
+    def __call__(self, td):
+        return self.oracle(td)
+
+
+def test_detector_finds_several_people_with_an_oracle_policy(cam):
+    truth = [PEOPLE, PEOPLE[1:2], []]
+    policy = OracleOnTruth(cam, truth)
+    # the oracle's trigger value is its IoU, and the score without a classifier its logistic: keep IoU >= 0.5
+    det = policy.bind(Detector(cam, policy, None, env_options={"crop_size": 16}, merge_iou=0.3, rounds=2, num_envs=18,
+                               min_score=1 / (1 + math.exp(-0.5))))
+    frames = torch.stack([painted(cam, p) for p in truth])
+    found = det.detect(frames)
+    gt = [torch.tensor(p, dtype=torch.float64).reshape(-1, 5) for p in truth]
+    results = [(torch.tensor([d.box for d in dets], dtype=torch.float64).reshape(-1, 5), torch.tensor([d.score for d in dets])) for dets in found]
+    m = multi_person_metrics(results, gt, lambda a, b: box_iou(cam, a, b))
+    assert m["recall"] == 1.0  # every person is found, and once only (duplicates merged)
+    assert m["precision"] == 1.0 and len(found[2]) == 0
+    assert det.net_evals > 0
+
+
+def test_detector_rejects_bad_frames(cam):
+    det = Detector(cam, TriggerAtOnce(), None, env_options={"crop_size": 16})
+    with pytest.raises(FrameError, match="calibration is for 128x128"):
+        det.detect(torch.zeros(1, 3, 64, 64, dtype=torch.uint8))
+    with pytest.raises(ValueError, match="uint8"):
+        det.detect(torch.zeros(1, 3, SIZE, SIZE))
+    with pytest.raises(ValueError, match="rounds"):
+        Detector(cam, TriggerAtOnce(), rounds=0)
+    with pytest.raises(ValueError, match="merge_iou"):
+        Detector(cam, TriggerAtOnce(), merge_iou=1.5)
+
+
+# ---------------------------------------------------------------------- frames
+def test_read_frames_images_folders_and_video(cam, tmp_path):
+    imgs = [painted(cam, PEOPLE[:k]) for k in range(3)]
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k, img in enumerate(imgs):
+        cv2.imwrite(str(folder / f"{k:02d}.png"), cv2.cvtColor(img.permute(1, 2, 0).numpy(), cv2.COLOR_RGB2BGR))
+    (folder / "notes.txt").write_text("not an image")
+    got = list(read_frames(folder))
+    assert [Path(n).name for n, _ in got] == ["00.png", "01.png", "02.png"]
+    assert all(torch.equal(f, img) for (_, f), img in zip(got, imgs))  # RGB order, exact (PNG)
+    assert torch.equal(next(iter(read_frames(folder / "01.png")))[1], imgs[1])
+    video = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (SIZE, SIZE))
+    for img in imgs:
+        writer.write(cv2.cvtColor(img.permute(1, 2, 0).numpy(), cv2.COLOR_RGB2BGR))
+    writer.release()
+    frames = list(read_frames(video))
+    assert len(frames) == 3 and frames[2][0].endswith("clip.avi#2")
+    assert (frames[1][1].float() - imgs[1].float()).abs().mean() < 8  # JPEG-compressed
+    with pytest.raises(FileNotFoundError, match="input not found"):
+        read_frames(tmp_path / "missing.mp4")
+    (tmp_path / "empty.mp4").write_bytes(b"")
+    with pytest.raises(FrameError, match="empty.mp4: not a readable video"):
+        read_frames(tmp_path / "empty.mp4")
+    (tmp_path / "nothing").mkdir()
+    with pytest.raises(FrameError, match="no image files"):
+        read_frames(tmp_path / "nothing")
+
+
+# ---------------------------------------------------------------------- the recipe
+@pytest.fixture(scope="module")
+def workspace(cam, tmp_path_factory):
+    """A calibration, frames, a video, and checkpoints of an untrained agent in the recipes' format."""
+    root = tmp_path_factory.mktemp("detect")
+    save_calibration(root / "calibration.yaml", cam)
+    frames = root / "frames"
+    frames.mkdir()
+    for k in range(3):
+        cv2.imwrite(str(frames / f"{k}.png"), cv2.cvtColor(painted(cam, PEOPLE[: k + 1]).permute(1, 2, 0).numpy(), cv2.COLOR_RGB2BGR))
+    preset = get_preset("smoke")
+    probe = OmniDetectionEnv(cam, torch.zeros(1, 3, SIZE, SIZE, dtype=torch.uint8), torch.zeros(1, 1, 5),
+                             torch.zeros(1, 1, dtype=torch.bool), crop_size=preset.crop_size,
+                             history_length=preset.history_length, box_features=preset.box_features)
+    for network, env in (("multitask", "omni"), ("dqn", "omni"), ("multitask", "image")):
+        torch.manual_seed(0)
+        net = make_network(network, probe, preset)
+        config = {"recipe": "test", "network": network, "env": env, "data": "none", "seed": 0, "preset": preset.__dict__}
+        save_checkpoint(root / f"{network}-{env}.pt", {"network": net.state_dict(), "config": config, "frames": 0})
+    return root
+
+
+def run_detect(*args):
+    sys.path.insert(0, str(REPO / "recipes"))
+    try:
+        import detect as recipe
+    finally:
+        sys.path.pop(0)
+    return recipe.main([str(a) for a in args] + ["--no-progress"])
+
+
+def test_detect_recipe_on_a_folder(workspace):
+    out = workspace / "out-folder"
+    m = run_detect("--checkpoint", workspace / "multitask-omni.pt", "--input", workspace / "frames",
+                   "--calibration", workspace / "calibration.yaml", "--out", out, "--batch", 2)
+    lines = [json.loads(line) for line in (out / "detections.jsonl").read_text().splitlines()]
+    assert [ln["frame"] for ln in lines] == [0, 1, 2] and lines[2]["source"].endswith("2.png")
+    for ln in lines:
+        for d in ln["detections"]:
+            assert {"x", "y", "rho", "beta", "width", "height", "score", "outline"} <= set(d)
+            assert d["x"] == pytest.approx(d["rho"] * math.cos(d["beta"]), abs=1e-3) and 0 <= d["score"] <= 1
+    assert m["frames"] == 3 and m["frames_per_s"] > 0 and json.loads((out / "metrics.json").read_text())["frames"] == 3
+    from rerun.chunk import RrdReader
+
+    paths = {str(c.entity_path) for c in RrdReader(str(out / "detections.rrd")).stream().to_chunks()}
+    assert "/image/detect/image" in paths
+
+
+def test_detect_recipe_on_a_dataset_scores_against_its_people(workspace, cam):
+    from omnidrl.data.dataset import ImageRecord, PersonRecord, write_dataset
+
+    records = [ImageRecord(file=f"{k}.png", split="test", people=[PersonRecord(box=b) for b in PEOPLE[: k + 1]]) for k in range(2)]
+    write_dataset(workspace / "data", cam, records, [painted(cam, PEOPLE[: k + 1]) for k in range(2)], progress=False, name="two")
+    m = run_detect("--checkpoint", workspace / "dqn-omni.pt", "--data", workspace / "data", "--out", workspace / "out-data", "--no-record")
+    assert m["people"] == 3 and m["images"] == 2 and 0 <= m["ap50"] <= 1
+    assert not (workspace / "out-data" / "detections.rrd").exists()
+
+
+@pytest.mark.parametrize(
+    "case, message",
+    [
+        ("missing_input", "input not found"),
+        ("empty_video", "not a readable video"),
+        ("wrong_size", "calibration is for 64x64"),
+        ("image_agent", "trained on the 'image' environment"),
+        ("missing_checkpoint", "not found"),
+        ("missing_calibration", "calibration file not found"),
+    ],
+)
+def test_detect_recipe_bad_input_exits_with_one_message(workspace, case, message, capsys):
+    small = workspace / "small.yaml"
+    if not small.exists():
+        f = 24.0
+        save_calibration(small, UnifiedCamera.from_opencv([[f, 0, 32], [0, f, 32], [0, 0, 1]], [0, 0, 0, 0], 0.9, (64, 64), look_down_pose(1.3)))
+    (workspace / "empty.mp4").write_bytes(b"")
+    args = {"checkpoint": workspace / "multitask-omni.pt", "input": workspace / "frames", "calibration": workspace / "calibration.yaml"}
+    if case == "missing_input":
+        args["input"] = workspace / "nope.mp4"
+    elif case == "empty_video":
+        args["input"] = workspace / "empty.mp4"
+    elif case == "wrong_size":
+        args["calibration"] = small
+    elif case == "image_agent":
+        args["checkpoint"] = workspace / "multitask-image.pt"
+    elif case == "missing_checkpoint":
+        args["checkpoint"] = workspace / "none.pt"
+    elif case == "missing_calibration":
+        args["calibration"] = workspace / "none.yaml"
+    out = workspace / f"out-{case}"
+    with pytest.raises(SystemExit) as exc:
+        run_detect(*sum(([f"--{k}", v] for k, v in args.items()), []), "--out", out, "--no-record")
+    text = str(exc.value.code) + capsys.readouterr().err
+    assert exc.value.code != 0 and message in text
+    if case == "wrong_size":  # the frames were refused before any line was written; the file is valid (empty)
+        assert (out / "detections.jsonl").read_text() == ""
