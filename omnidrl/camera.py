@@ -33,7 +33,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Protocol, Sequence, runtime_checkable
 
 import numpy as np
 import torch
@@ -43,6 +43,8 @@ from .io import atomic_write
 
 __all__ = [
     "CalibrationError",
+    "CameraModel",
+    "PosedCamera",
     "UnifiedCamera",
     "look_down_pose",
     "load_calibration",
@@ -52,6 +54,54 @@ __all__ = [
 
 class CalibrationError(ValueError):
     """A calibration file or parameter set is missing a field or holds an invalid value."""
+
+
+@runtime_checkable
+class CameraModel(Protocol):
+    """What the rest of the package needs of a camera: :class:`UnifiedCamera`, :class:`omnidrl.ocam.OCamCamera`.
+
+    Every model uses this module's frames and pixel convention, and these members with
+    :class:`UnifiedCamera`'s shapes and meanings. ``isinstance(x, CameraModel)`` checks
+    that the members exist (not their signatures).
+    """
+
+    image_size: tuple[int, int]
+    camera_from_world: Tensor
+
+    @property
+    def dtype(self) -> torch.dtype: ...
+
+    @property
+    def device(self) -> torch.device: ...
+
+    @property
+    def width(self) -> int: ...
+
+    @property
+    def height(self) -> int: ...
+
+    @property
+    def center(self) -> Tensor: ...
+
+    def to(self, device=None, dtype: torch.dtype | None = None) -> "CameraModel": ...
+
+    def world_to_camera(self, points: Tensor) -> Tensor: ...
+
+    def camera_to_world(self, points: Tensor) -> Tensor: ...
+
+    def rays_to_world(self, rays: Tensor) -> Tensor: ...
+
+    def project(self, points: Tensor) -> Tensor: ...
+
+    def project_world(self, points: Tensor) -> Tensor: ...
+
+    def visible(self, points: Tensor) -> Tensor: ...
+
+    def visible_world(self, points: Tensor) -> Tensor: ...
+
+    def unproject(self, pixels: Tensor) -> Tensor: ...
+
+    def pixel_rays(self) -> tuple[Tensor, Tensor]: ...
 
 
 def _check_points(points: Tensor, last: int, name: str) -> None:
@@ -92,8 +142,78 @@ def _as_param(value, name: str, dtype, device, shape=()) -> Tensor:
     return t
 
 
+class PosedCamera:
+    """What every camera model shares: an ``image_size`` ``(width, height)`` and a rigid pose
+    ``camera_from_world`` (4, 4), with the frame conversions and the per-pixel rays they give.
+    Subclasses define ``project``, ``visible`` and ``unproject`` on camera frame points and
+    ``dtype``/``device``; the world versions follow."""
+
+    image_size: tuple[int, int]
+    camera_from_world: Tensor
+
+    @property
+    def width(self) -> int:
+        return self.image_size[0]
+
+    @property
+    def height(self) -> int:
+        return self.image_size[1]
+
+    @property
+    def center(self) -> Tensor:
+        """(3,) the single effective viewpoint in world coordinates."""
+        R, t = self.camera_from_world[:3, :3], self.camera_from_world[:3, 3]
+        return -R.T @ t
+
+    # ------------------------------------------------------------------ frames
+    def world_to_camera(self, points: Tensor) -> Tensor:
+        """World points ``(..., 3)`` to the camera frame ``(..., 3)``."""
+        _check_points(points, 3, "points")
+        pose = self.camera_from_world.to(points)
+        return points @ pose[:3, :3].T + pose[:3, 3]
+
+    def camera_to_world(self, points: Tensor) -> Tensor:
+        """Camera frame points or directions ``(..., 3)`` to the world frame (rotation + translation)."""
+        _check_points(points, 3, "points")
+        pose = self.camera_from_world.to(points)
+        return (points - pose[:3, 3]) @ pose[:3, :3]
+
+    def rays_to_world(self, rays: Tensor) -> Tensor:
+        """Camera frame directions ``(..., 3)`` rotated into the world frame (no translation)."""
+        _check_points(rays, 3, "rays")
+        return rays @ self.camera_from_world[:3, :3].to(rays)
+
+    def project_world(self, points: Tensor) -> Tensor:
+        """World points ``(..., 3)`` to pixels ``(..., 2)`` through ``camera_from_world``."""
+        return self.project(self.world_to_camera(points))
+
+    def visible_world(self, points: Tensor) -> Tensor:
+        """Bool ``(...)``: :meth:`visible` for world points."""
+        return self.visible(self.world_to_camera(points))
+
+    def pixel_rays(self) -> tuple[Tensor, Tensor]:
+        """World frame unit rays for every pixel centre, and a validity mask.
+
+        Returns ``rays`` (height, width, 3) and ``valid`` (height, width) bool; cached per
+        camera, dtype and device, since environments and renderers query it constantly.
+        """
+        key = (self.dtype, self.device)
+        cache = self.__dict__.setdefault("_ray_cache", {})
+        if key not in cache:
+            v, u = torch.meshgrid(
+                torch.arange(self.height, dtype=self.dtype, device=self.device),
+                torch.arange(self.width, dtype=self.dtype, device=self.device),
+                indexing="ij",
+            )
+            rays_cam = self.unproject(torch.stack((u, v), dim=-1))
+            valid = torch.isfinite(rays_cam).all(-1) & self.visible(torch.nan_to_num(rays_cam, nan=0.0))
+            rays = self.rays_to_world(torch.nan_to_num(rays_cam, nan=0.0))
+            cache[key] = (rays, valid)
+        return cache[key]
+
+
 @dataclass
-class UnifiedCamera:
+class UnifiedCamera(PosedCamera):
     """A central omnidirectional camera: unified sphere model + radial-tangential distortion.
 
     Args:
@@ -167,38 +287,6 @@ class UnifiedCamera:
     def device(self) -> torch.device:
         return self.K.device
 
-    @property
-    def width(self) -> int:
-        return self.image_size[0]
-
-    @property
-    def height(self) -> int:
-        return self.image_size[1]
-
-    @property
-    def center(self) -> Tensor:
-        """(3,) the single effective viewpoint in world coordinates."""
-        R, t = self.camera_from_world[:3, :3], self.camera_from_world[:3, 3]
-        return -R.T @ t
-
-    # ------------------------------------------------------------------ frames
-    def world_to_camera(self, points: Tensor) -> Tensor:
-        """World points ``(..., 3)`` to the camera frame ``(..., 3)``."""
-        _check_points(points, 3, "points")
-        pose = self.camera_from_world.to(points)
-        return points @ pose[:3, :3].T + pose[:3, 3]
-
-    def camera_to_world(self, points: Tensor) -> Tensor:
-        """Camera frame points or directions ``(..., 3)`` to the world frame (rotation + translation)."""
-        _check_points(points, 3, "points")
-        pose = self.camera_from_world.to(points)
-        return (points - pose[:3, 3]) @ pose[:3, :3]
-
-    def rays_to_world(self, rays: Tensor) -> Tensor:
-        """Camera frame directions ``(..., 3)`` rotated into the world frame (no translation)."""
-        _check_points(rays, 3, "rays")
-        return rays @ self.camera_from_world[:3, :3].to(rays)
-
     # ------------------------------------------------------------------ projection
     def _distort(self, m: Tensor) -> Tensor:
         k1, k2, p1, p2 = self.D.to(m).unbind()
@@ -241,10 +329,6 @@ class UnifiedCamera:
         """
         return self._apply_K(self._distort(self.normalized(points)))
 
-    def project_world(self, points: Tensor) -> Tensor:
-        """World points ``(..., 3)`` to pixels ``(..., 2)`` through ``camera_from_world``."""
-        return self.project(self.world_to_camera(points))
-
     def visible(self, points: Tensor) -> Tensor:
         """Bool ``(...)``: whether camera frame points ``(..., 3)`` are imaged by the model.
 
@@ -256,10 +340,6 @@ class UnifiedCamera:
         xi = self.xi.to(points)
         limit = torch.minimum(xi, 1.0 / xi) if xi > 0 else xi
         return (points[..., 2] > -limit * r) & (r > 0) & torch.isfinite(points).all(-1)
-
-    def visible_world(self, points: Tensor) -> Tensor:
-        """Bool ``(...)``: :meth:`visible` for world points."""
-        return self.visible(self.world_to_camera(points))
 
     def unproject(self, pixels: Tensor, iterations: int = 8) -> Tensor:
         """Pixels ``(..., 2)`` to unit rays ``(..., 3)`` on the sphere, in the camera frame.
@@ -287,26 +367,6 @@ class UnifiedCamera:
         factor = (xi + torch.sqrt(disc)) / (r2 + 1)  # NaN where disc < 0
         rays = torch.stack((factor * m[..., 0], factor * m[..., 1], factor - xi), dim=-1)
         return rays
-
-    def pixel_rays(self) -> tuple[Tensor, Tensor]:
-        """World frame unit rays for every pixel centre, and a validity mask.
-
-        Returns ``rays`` (height, width, 3) and ``valid`` (height, width) bool; cached per
-        camera, dtype and device, since environments and renderers query it constantly.
-        """
-        key = (self.dtype, self.device)
-        cache = self.__dict__.setdefault("_ray_cache", {})
-        if key not in cache:
-            v, u = torch.meshgrid(
-                torch.arange(self.height, dtype=self.dtype, device=self.device),
-                torch.arange(self.width, dtype=self.dtype, device=self.device),
-                indexing="ij",
-            )
-            rays_cam = self.unproject(torch.stack((u, v), dim=-1))
-            valid = torch.isfinite(rays_cam).all(-1) & self.visible(torch.nan_to_num(rays_cam, nan=0.0))
-            rays = self.rays_to_world(torch.nan_to_num(rays_cam, nan=0.0))
-            cache[key] = (rays, valid)
-        return cache[key]
 
     # ------------------------------------------------------------------ OpenCV interop
     def to_opencv(self) -> dict:

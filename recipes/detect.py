@@ -24,11 +24,12 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
-from omnidrl.camera import CalibrationError, load_calibration
+from omnidrl.camera import CalibrationError
 from omnidrl.detect import Detector, FrameError, read_frames
 from omnidrl.evaluation import multi_person_metrics
 from omnidrl.geometry import box_iou
 from omnidrl.logging import RerunLogger, detection_blueprint
+from omnidrl.ocam import load_camera
 from omnidrl.training import write_json
 
 
@@ -38,7 +39,7 @@ def parse_args(argv) -> argparse.Namespace:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--input", help="an image, a folder of images or a video file")
     src.add_argument("--data", help="a dataset (built-in name or folder): detect on its images and score against its people")
-    p.add_argument("--calibration", help="the camera's calibration (YAML of omnidrl/OpenCV omnidir); needed with --input")
+    p.add_argument("--calibration", help="the camera's calibration: YAML (omnidrl / OpenCV omnidir) or OCamCalib calib_results.txt; needed with --input")
     p.add_argument("--split", default="test", help="with --data: the split to use ('all' for every image)")
     p.add_argument("--images", type=int, default=0, help="only the first N frames (0: all)")
     p.add_argument("--out", default=None, help="output folder (default logs/detect-<input name>)")
@@ -91,7 +92,7 @@ def main(argv=None) -> dict:
         if args.data:
             camera, frames, truth, total = dataset_frames(args.data, args.split, show)
         else:
-            camera = load_calibration(args.calibration)
+            camera = load_camera(args.calibration)
             frames, total = read_frames(args.input), None
         detector = Detector.from_checkpoint(args.checkpoint, camera, device=args.device, rounds=args.rounds,
                                             merge_iou=args.merge_iou, select_threshold=args.select_threshold,

@@ -133,6 +133,7 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
     buffer = make_replay_buffer(preset, scratch_dir=run_dir / "replay")
 
     frames, updates, start_time = 0, 0, time.time()
+    curve: list[dict] = []  # the learning curve: periodic evaluations on a test subset (preset.eval_every)
     if args.resume:
         state = load_checkpoint(ckpt_path)
         net.load_state_dict(state["network"])
@@ -142,6 +143,7 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
         if guided is not None:
             guided.load_state_dict(state["guided"], strict=False)
         frames, updates = state["frames"], state["updates"]
+        curve = list(state.get("curve", []))
         set_rng_state(state["rng"])
         env.rng.set_state(state["env_rng"])
         start_time -= state["elapsed"]
@@ -156,7 +158,7 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
         save_checkpoint(ckpt_path, {
             "network": net.state_dict(), "dqn_loss": dqn_loss.state_dict(), "optimizer": optim.state_dict(),
             "exploration": exploration.state_dict(), "guided": guided.state_dict() if guided is not None else {}, "frames": frames, "updates": updates, "rng": rng_state(),
-            "env_rng": env.rng.get_state(), "elapsed": time.time() - start_time, "config": config,
+            "env_rng": env.rng.get_state(), "elapsed": time.time() - start_time, "config": config, "curve": curve,
             "observation": {"crop_size": preset.crop_size, "extra_dim": getattr(net, "extra_dim", 0)},
         })
 
@@ -199,6 +201,10 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
         for _ in tqdm(range(preset.pretrain_updates), desc="pre-training on demonstrations", unit="update", disable=not show):
             update(buffer.sample().to(args.device))
             updates += 1
+
+    def curve_point(m: dict) -> dict:
+        return {"frames": frames, "updates": updates, "seconds": round(time.time() - start_time, 1),
+                **{k: m[k] for k in ("correct_pct", "avg_iou", "avg_steps", "images")}}
 
     def run_eval(images: int) -> dict:
         eval_set = first_images(test_set, images)
@@ -248,7 +254,9 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
                                 T=f"{exploration.temperature:.2f}" if hasattr(exploration, "temperature") else "",
                                 trig=f"{episode_reward.mean().item():.1f}" if episode_reward.numel() else "")
                 if preset.eval_every and frames - last_eval >= preset.eval_every:
-                    logger.log_eval(run_eval(preset.eval_images), frames)
+                    point = run_eval(preset.eval_images)
+                    curve.append(curve_point(point))
+                    logger.log_eval(point, frames)
                     last_eval = frames
                 if frames - last_ckpt >= preset.checkpoint_every:
                     checkpoint()
@@ -263,8 +271,8 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
         train_seconds = time.time() - start_time
         metrics = run_eval(args.eval_images)
         metrics.update(train_seconds=train_seconds, wall_seconds=time.time() - start_time, updates=updates, seed=args.seed, preset=preset.name,
-                       network=args.network, env=args.env_kind, data=args.data)
-        logger.log_eval({k: v for k, v in metrics.items() if isinstance(v, (int, float))}, frames)
+                       network=args.network, env=args.env_kind, data=args.data, curve=curve + [curve_point(metrics)])
+        logger.log_eval({k: v for k, v in metrics.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}, frames)
     write_json(run_dir / "metrics.json", metrics)
     print(format_paper_table({f"{recipe} ({args.network}, {args.env_kind})": metrics}))
     print(f"wrote {run_dir}/checkpoint.pt, metrics.json, recording.rrd")

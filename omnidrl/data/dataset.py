@@ -3,12 +3,19 @@
 A dataset is one folder (format ``"omnidrl-dataset"``, version 1)::
 
     calibration.yaml    the camera, as written by omnidrl.camera.save_calibration
+    (or calib_results.txt  an OCamCalib camera, see omnidrl.ocam; exactly one of the two)
     images/             PNG or JPEG images, exactly the calibration's size
     annotations.json    {"format": "omnidrl-dataset", "version": 1, "name": ...,
                          "box_fields": ["rho", "beta", "z", "w", "h"], "meta": {...},
                          "images": [{"file": "000000.png", "split": "train", "tags": [...],
                                      "people": [{"box": [rho, beta, z, w, h], "visible": 1.0,
                                                  "foot": [x, y, z], "tags": [...]}]}]}
+
+The camera is either the unified model (``calibration.yaml``, OpenCV omnidir
+FileStorage) or Scaramuzza's OCamCalib model (``calib_results.txt`` as the OCamCalib
+toolbox exports it, read by :func:`omnidrl.ocam.load_ocam_calibration`; its optional
+``#camera_from_world`` section holds the pose, else :func:`omnidrl.camera.look_down_pose`
+at 1 m). A folder holding both is refused.
 
 ``file`` is relative to ``images/`` (forward slashes). Boxes are in the world frame of
 :mod:`omnidrl.camera` with the parameters of :mod:`omnidrl.geometry` (metres, radians);
@@ -42,6 +49,7 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from ..camera import CalibrationError, UnifiedCamera, load_calibration, save_calibration
+from ..ocam import OCamCamera, load_ocam_calibration, save_ocam_calibration
 from ..io import atomic_write
 from ..geometry import BOX_FIELDS, box_edges, box_outline
 
@@ -68,6 +76,7 @@ FORMAT_VERSION = 1
 SPLITS = ("train", "test", "val")
 ANNOTATIONS = "annotations.json"
 CALIBRATION = "calibration.yaml"
+OCAM_CALIBRATION = "calib_results.txt"
 IMAGES = "images"
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 _TOP_KEYS = {"format", "version", "name", "box_fields", "meta", "images"}
@@ -397,10 +406,15 @@ def load_dataset(path: str | os.PathLike) -> OmniDataset:
         raise DatasetError(f"{root}: dataset folder not found")
     ann = root / ANNOTATIONS
     data = _load_json(ann)
+    calibration = root / CALIBRATION
+    if (root / OCAM_CALIBRATION).is_file():
+        if calibration.is_file():
+            raise DatasetError(f"{root}: holds both {CALIBRATION} and {OCAM_CALIBRATION}; keep the one camera it was taken with")
+        calibration = root / OCAM_CALIBRATION
     try:
-        camera = load_calibration(root / CALIBRATION)
+        camera = load_ocam_calibration(calibration) if calibration.name == OCAM_CALIBRATION else load_calibration(calibration)
     except FileNotFoundError:
-        raise DatasetError(f"{root / CALIBRATION}: calibration file not found") from None
+        raise DatasetError(f"{calibration}: calibration file not found (nor {OCAM_CALIBRATION})") from None
     except CalibrationError as exc:
         raise DatasetError(str(exc)) from exc
     records = [_parse_record(obj, i, ann) for i, obj in enumerate(data["images"])]
@@ -413,7 +427,7 @@ def load_dataset(path: str | os.PathLike) -> OmniDataset:
         size = _image_size(root / IMAGES / rec.file, where(i))
         if size != camera.image_size:
             raise DatasetError(
-                f"{where(i)}: image is {size[0]}x{size[1]} but the calibration {root / CALIBRATION} is "
+                f"{where(i)}: image is {size[0]}x{size[1]} but the calibration {calibration} is "
                 f"{camera.width}x{camera.height}"
             )
     _check_field_of_view(camera, records, where)
@@ -444,8 +458,8 @@ class _DatasetWriter:
     """Writes a dataset image by image; :meth:`finish` writes ``annotations.json`` last."""
 
     def __init__(self, out_dir, camera: UnifiedCamera, overwrite: bool):
-        if not isinstance(camera, UnifiedCamera):
-            raise TypeError(f"camera must be a UnifiedCamera, got {type(camera).__name__}")
+        if not isinstance(camera, (UnifiedCamera, OCamCamera)):
+            raise TypeError(f"camera must be a UnifiedCamera or an OCamCamera, got {type(camera).__name__}")
         self.root = Path(out_dir)
         ann = self.root / ANNOTATIONS
         if ann.exists():
@@ -453,7 +467,12 @@ class _DatasetWriter:
                 raise FileExistsError(f"{ann} exists: {self.root} already holds a dataset (pass overwrite=True to replace it)")
             ann.unlink()  # the folder is incomplete until the new annotations are written
         (self.root / IMAGES).mkdir(parents=True, exist_ok=True)
-        save_calibration(self.root / CALIBRATION, camera)
+        if isinstance(camera, OCamCamera):
+            save_ocam_calibration(self.root / OCAM_CALIBRATION, camera)
+            (self.root / CALIBRATION).unlink(missing_ok=True)  # a replaced dataset's other camera
+        else:
+            save_calibration(self.root / CALIBRATION, camera)
+            (self.root / OCAM_CALIBRATION).unlink(missing_ok=True)
         self.camera = camera
         self.records: list[ImageRecord] = []
         self._files: set[str] = set()
@@ -516,7 +535,8 @@ def write_dataset(
 
     Args:
         out_dir: the folder (created if needed).
-        camera: the calibration, written to ``calibration.yaml``.
+        camera: the calibration, written to ``calibration.yaml`` (an
+            :class:`~omnidrl.ocam.OCamCamera` to ``calib_results.txt``).
         records: one :class:`ImageRecord` per image; ``file`` picks the name under
             ``images/`` and the format (``.png`` lossless, ``.jpg``/``.jpeg`` quality 95).
         images: ``(3, H, W)`` uint8 RGB tensors in record order (a list or any iterator,

@@ -83,7 +83,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..camera import UnifiedCamera, look_down_pose
+from ..camera import CameraModel, UnifiedCamera, look_down_pose
 
 __all__ = [
     "ROOM_STYLES",
@@ -472,7 +472,7 @@ def synthetic_camera(
 
 def _fov_regions(camera: UnifiedCamera, config: RenderConfig) -> tuple[Tensor, Tensor]:
     """``(imaged, body)`` bool ``(H, W)``: the mirror's field of view and the camera body disc."""
-    if not isinstance(camera, UnifiedCamera):
+    if not isinstance(camera, CameraModel):
         raise TypeError(f"camera must be an UnifiedCamera, got {type(camera).__name__}")
     if not isinstance(config, RenderConfig):
         raise TypeError(f"config must be a RenderConfig, got {type(config).__name__}")
@@ -1407,7 +1407,7 @@ class SceneRenderer:
     """
 
     def __init__(self, camera: UnifiedCamera, config: RenderConfig = RenderConfig()) -> None:
-        if not isinstance(camera, UnifiedCamera):
+        if not isinstance(camera, CameraModel):
             raise TypeError(f"camera must be an UnifiedCamera, got {type(camera).__name__}")
         if not isinstance(config, RenderConfig):
             raise TypeError(f"config must be a RenderConfig, got {type(config).__name__}")

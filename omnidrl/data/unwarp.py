@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..camera import UnifiedCamera, _check_points
+from ..camera import CameraModel, UnifiedCamera, _check_points
 from ..geometry import box_corners, check_boxes
 
 __all__ = ["Unwarper"]
@@ -76,7 +76,7 @@ class Unwarper:
         height: int = 256,
         elevation: tuple[float, float] = (math.radians(-60.0), math.radians(30.0)),
     ) -> None:
-        if not isinstance(camera, UnifiedCamera):
+        if not isinstance(camera, CameraModel):
             raise TypeError(f"camera must be a UnifiedCamera, got {type(camera).__name__}")
         for name, value in (("width", width), ("height", height)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 2:

@@ -40,7 +40,7 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-from ..camera import UnifiedCamera
+from ..camera import CameraModel
 from ..geometry import box_corners, box_image_bounds, box_mask, box_overlap
 from .base import BoxSearchEnv, crop_rectangles, evenly_spaced_angles, parse_bounds, sample_grid
 
@@ -78,7 +78,7 @@ class OmniDetectionEnv(BoxSearchEnv):
 
     def __init__(
         self,
-        camera: UnifiedCamera,
+        camera: CameraModel,
         images: Tensor,
         gt_boxes: Tensor,
         gt_valid: Tensor,
@@ -97,8 +97,8 @@ class OmniDetectionEnv(BoxSearchEnv):
         max_angular_width: float = math.radians(150),
         **kwargs,
     ) -> None:
-        if not isinstance(camera, UnifiedCamera):
-            raise TypeError(f"camera must be an UnifiedCamera, got {type(camera).__name__}")
+        if not isinstance(camera, CameraModel):
+            raise TypeError(f"camera must be a camera model (UnifiedCamera, OCamCamera), got {type(camera).__name__}")
         if crop_mode not in ("enclosing", "rectified"):
             raise ValueError(f"crop_mode must be 'enclosing' or 'rectified', got {crop_mode!r}")
         if tuple(images.shape[-2:]) != (camera.height, camera.width):

@@ -62,7 +62,7 @@ from tensordict import TensorDictBase
 from torch import Tensor
 from torchrl.record.loggers import Logger
 
-from ..camera import UnifiedCamera
+from ..camera import CameraModel, UnifiedCamera
 from ..geometry import box_outline, check_boxes
 
 __all__ = [
@@ -753,8 +753,8 @@ class RerunLogger(Logger):
             if key in keys and tuple(td.get(key).shape) != (n, actions):
                 got = tuple(td.get(key).shape)
                 raise ValueError(f"td[{key!r}] must have shape {(n, actions)} (one column per action name), got {got}")
-        if d == 5 and not isinstance(camera, UnifiedCamera):
-            raise TypeError(f"camera must be an omnidrl.camera.UnifiedCamera for world boxes, got {type(camera).__name__}")
+        if d == 5 and not isinstance(camera, CameraModel):
+            raise TypeError(f"camera must be a camera model (omnidrl.camera.UnifiedCamera, omnidrl.ocam.OCamCamera) for world boxes, got {type(camera).__name__}")
         if not isinstance(images, Tensor) or images.dtype != torch.uint8 or tuple(images.shape[:2]) != (n, 3) or images.ndim != 4:
             got = f"{images.dtype} {tuple(images.shape)}" if isinstance(images, Tensor) else type(images).__name__
             raise ValueError(f"images must be uint8 (N={n}, 3, H, W), got {got}")
