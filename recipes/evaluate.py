@@ -40,6 +40,9 @@ def main(argv=None) -> dict:
     p.add_argument("--data", default=None, help="dataset name or folder (default: the checkpoint's, or synth-921)")
     p.add_argument("--split", default="test")
     p.add_argument("--images", type=int, default=0, help="evaluate only the first N images (0: all)")
+    p.add_argument("--min-people", type=int, default=0,
+                   help="only images with at least this many people (e.g. 1 on a dataset with person-free images, "
+                        "which the single-detection protocol can only count as misses)")
     p.add_argument("--env", default=None, choices=("omni", "image", "panorama"), help="oracle only (default omni)")
     p.add_argument("--preset", default="quick", help="oracle only: the preset giving crop size and episode rules")
     p.add_argument("--device", default="cpu")
@@ -66,8 +69,15 @@ def main(argv=None) -> dict:
         out = Path(args.out or f"logs/eval-oracle-{kind}")
         name = f"oracle ({kind})"
 
-    dataset = get_dataset(data)
-    test_set = first_images(dataset.split(args.split), args.images)
+    try:
+        dataset = get_dataset(data)
+        test_set = dataset.split(args.split)
+    except (FileNotFoundError, ValueError) as exc:
+        sys.exit(f"error: --data {data}: {exc}")
+    if args.min_people > 0:
+        test_set = type(test_set)(test_set.root, test_set.camera, [r for r in test_set.records if len(r.people) >= args.min_people],
+                                  f"{test_set.name}[people>={args.min_people}]", test_set.meta)
+    test_set = first_images(test_set, args.images)
     if len(test_set) == 0:
         sys.exit(f"error: the {args.split!r} split of {data} has no images")
     unwarper = None
@@ -112,7 +122,8 @@ def main(argv=None) -> dict:
     if logger is not None:
         logger.log_eval(metrics)
         logger.close()
-    write_json(out / ("metrics.json" if state is None else "eval_metrics.json"), {"method": name, "data": data, "split": args.split, **metrics})
+    write_json(out / ("metrics.json" if state is None else "eval_metrics.json"),
+               {"method": name, "data": data, "split": args.split, "min_people": args.min_people, **metrics})
     print(format_paper_table({name: metrics}))
     extra = {k: round(metrics[k], 4) for k in ("rmse_rho", "rmse_beta", "std_rho", "std_beta", "detections_per_s") if k in metrics}
     print(extra)

@@ -11,6 +11,7 @@ camera is drawn from, with the seed). The result loads with ``omnidrl.data.datas
 from __future__ import annotations
 
 import argparse
+import sys
 
 from omnidrl.data.dataset import build_synthetic, sample_camera
 
@@ -53,6 +54,14 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def main(argv=None) -> None:
     args = parse_args(argv)
+    try:
+        dataset = render(args)
+    except (ValueError, FileExistsError) as exc:  # bad settings or an existing dataset: one message, no traceback
+        sys.exit(f"error: {exc}")
+    print(dataset)
+
+
+def render(args: argparse.Namespace):
     camera = sample_camera(
         args.image_size,
         args.seed,
@@ -80,7 +89,7 @@ def main(argv=None) -> None:
         progress=True,
         **overrides,
     )
-    print(dataset)
+    return dataset
 
 
 if __name__ == "__main__":

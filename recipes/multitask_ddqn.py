@@ -71,6 +71,8 @@ def parse_args(argv, network: str, env_kind: str) -> argparse.Namespace:
     p.add_argument("--guided", type=float, default=None, help="initial probability of guided (oracle) exploration")
     p.add_argument("--margin", type=float, default=None, help="weight of the expert margin loss (0: off)")
     p.add_argument("--frames", type=int, default=None, help="override the preset's total frames")
+    p.add_argument("--crop-mode", default=None, choices=("enclosing", "rectified"),
+                   help="world-box crops: the outline's enclosing rectangle (the paper) or the box's rectified 3D rectangle")
     p.add_argument("--eval-images", type=int, default=0, help="final evaluation on the first N test images (0: all)")
     p.add_argument("--rerun-spawn", action="store_true", help="also open the Rerun viewer")
     p.add_argument("--rerun-connect", default=None, metavar="URL", help="also stream to a running Rerun viewer")
@@ -86,7 +88,7 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
     if args.threads:
         torch.set_num_threads(args.threads)
     overrides = {k: v for k, v in (("demo_frames", args.demos), ("total_frames", args.frames), ("expert_margin", args.margin),
-                                           ("pretrain_updates", args.pretrain)) if v is not None}
+                                           ("pretrain_updates", args.pretrain), ("crop_mode", args.crop_mode)) if v is not None}
     if args.guided is not None:
         overrides["guided"] = (args.guided, min(args.guided, PRESETS[args.preset].guided[1]))
     preset = get_preset(args.preset, **overrides)

@@ -381,3 +381,9 @@ def test_make_dataset_recipe_smoke(tmp_path):
     assert 0.85 <= data.camera.xi.item() <= 0.95 and data.camera.center[2].item() == pytest.approx(1.4)
     with pytest.raises(SystemExit):
         recipe.parse_args(["--out", str(out), "--num-images", "3", "--seed", "2", "--xi", "1", "2", "3"])
+    # bad settings, or an existing dataset without --overwrite: one message, and the dataset already there is kept
+    for extra, message in ((["--test-fraction", "1.0"], "test_fraction"), ([], "overwrite")):
+        with pytest.raises(SystemExit) as exc:
+            recipe.main(["--out", str(out), "--num-images", "3", "--seed", "2", "--image-size", "64", *extra])
+        assert message in str(exc.value.code)
+    assert len(load_dataset(out)) == 3

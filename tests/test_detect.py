@@ -298,3 +298,15 @@ def test_detect_recipe_bad_input_exits_with_one_message(workspace, case, message
     assert exc.value.code != 0 and message in text
     if case == "wrong_size":  # the frames were refused before any line was written; the file is valid (empty)
         assert (out / "detections.jsonl").read_text() == ""
+
+
+def test_detect_recipe_as_a_command_prints_no_traceback(workspace):
+    import os
+    import subprocess
+
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    res = subprocess.run([sys.executable, str(REPO / "recipes" / "detect.py"), "--checkpoint", str(workspace / "multitask-omni.pt"),
+                          "--input", str(workspace / "missing.mp4"), "--calibration", str(workspace / "calibration.yaml")],
+                         capture_output=True, text=True, timeout=300, env=env, cwd=workspace)
+    assert res.returncode != 0 and "Traceback" not in res.stderr
+    assert "error: input not found" in res.stderr and "missing.mp4" in res.stderr

@@ -1,0 +1,209 @@
+"""Speed of every method side by side, and how the cost grows with image size and batch size.
+
+    python bench/speed.py --checkpoint logs/paper/ours-s0/checkpoint.pt     # about 10 minutes on 1 core
+    python bench/speed.py --quick                                           # a check that it runs
+
+On the same freshly rendered scenes (one person each, ``synthetic_camera`` of each size):
+
+1. **Methods at 640×640**: detections per second and network evaluations per detection of
+   the agent (the paper's test protocol, :func:`omnidrl.evaluation.evaluate`), of HOG on the
+   distorted image and on the unwarped panorama (evaluations: HOG windows), and of the
+   exhaustive search (the agent's classifier over :func:`omnidrl.baselines.exhaustive_grid`);
+   and the cost of unwarping itself.
+2. **Image size** (480, 640, 960, 1280): rendering, unwarping, batched environment steps
+   (N = 64 slots, random actions), the agent's detections/s and HOG-on-panorama's.
+3. **Batch size** (16, 64, 256 slots at 640): environment slot steps per second and the
+   agent's detections per second.
+
+Prints Markdown tables and writes them with the raw numbers to ``--out`` (``speed.md``,
+``speed.json``). Without a checkpoint an untrained multi-task network is timed (it rarely
+triggers, so it runs all 100 steps of every start: an upper bound on the agent's cost).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+class Scenes:
+    """K rendered scenes of one image size, as a minimal dataset for ``make_env``."""
+
+    def __init__(self, size: int, k: int, seed: int = 0) -> None:
+        from omnidrl.data.render import RenderConfig, SceneRenderer, synthetic_camera
+
+        self.camera = synthetic_camera(size)
+        renderer = SceneRenderer(self.camera, RenderConfig(image_size=(size, size)))
+        start = time.perf_counter()
+        scenes = [renderer.render(seed * 1000 + i) for i in range(k)]
+        self.render_s = (time.perf_counter() - start) / k
+        self.images = torch.stack([s.image for s in scenes])
+        p = max(1, max(len(s.people) for s in scenes))
+        self.gt = torch.zeros(k, p, 5)
+        self.valid = torch.zeros(k, p, dtype=torch.bool)
+        for i, s in enumerate(scenes):
+            for j, person in enumerate(s.people):
+                self.gt[i, j], self.valid[i, j] = torch.tensor(person.box), True
+
+    def __len__(self) -> int:
+        return self.images.shape[0]
+
+    def boxes(self):
+        return self.gt, self.valid
+
+    def load_images(self, progress: bool = False):
+        return self.images
+
+
+def load_agent(checkpoint: Path | None):
+    from omnidrl.training import get_preset, load_checkpoint
+
+    if checkpoint is not None and checkpoint.is_file():
+        state = load_checkpoint(checkpoint)
+        fields = {k: (tuple(v) if isinstance(v, list) else v) for k, v in state["config"]["preset"].items()}
+        return get_preset(fields.pop("name")).replace(**fields), state["network"], str(checkpoint)
+    return get_preset("quick"), None, "untrained multi-task network"
+
+
+def agent_rate(scenes: Scenes, preset, weights, num_envs: int = 64) -> dict:
+    from omnidrl.evaluation import evaluate
+    from omnidrl.training import classifier_scorer, make_actor, make_classifier, make_env, make_network
+
+    env = make_env(scenes, preset, mode="eval", num_envs=num_envs)
+    net = make_network("multitask", env, preset)
+    if weights is not None:
+        net.load_state_dict(weights)
+    net.eval()
+    with torch.no_grad():
+        m, _ = evaluate(env, make_actor(net, env), classifier_scorer(make_classifier(net)), progress=False)
+    return {"detections_per_s": m["detections_per_s"], "net_evals": m["net_evals_per_image"], "correct_pct": m["correct_pct"]}, env, net
+
+
+def env_rate(scenes: Scenes, preset, num_envs: int, steps: int) -> float:
+    from omnidrl.envs import NUM_ACTIONS, OmniDetectionEnv
+
+    env = OmniDetectionEnv(scenes.camera, scenes.images, scenes.gt, scenes.valid, num_envs=num_envs, crop_size=preset.crop_size,
+                           history_length=preset.history_length, box_features=preset.box_features, crop_mode=preset.crop_mode)
+    g = torch.Generator().manual_seed(0)
+    td = env.reset()
+    for t in range(steps + 3):
+        if t == 3:
+            start = time.perf_counter()
+        td.set("action", torch.nn.functional.one_hot(torch.randint(0, NUM_ACTIONS, (num_envs,), generator=g), NUM_ACTIONS))
+        _, td = env.step_and_maybe_reset(td)
+    return steps * num_envs / (time.perf_counter() - start)
+
+
+def hog_rate(scenes: Scenes, mode: str) -> dict:
+    from omnidrl.baselines import HOGBaseline
+
+    hog = HOGBaseline(scenes.camera, mode)
+    images = [scenes.images[i].permute(1, 2, 0).contiguous().numpy() for i in range(len(scenes))]
+    start = time.perf_counter()
+    dets = [hog.detect(img) for img in images]
+    elapsed = time.perf_counter() - start
+    return {"detections_per_s": len(images) / elapsed, "net_evals": float(np.mean([d.windows for d in dets])),
+            "unwarp_ms": 1e3 * float(np.mean([d.unwarp_s for d in dets]))}
+
+
+def exhaustive_rate(scenes: Scenes, env, net, images: int) -> dict:
+    from omnidrl.baselines import ExhaustiveSearch, exhaustive_grid
+
+    search = ExhaustiveSearch(env, net, exhaustive_grid())
+    start = time.perf_counter()
+    with torch.no_grad():
+        for i in range(images):
+            search.detect(scenes.images[i])
+    return {"detections_per_s": images / (time.perf_counter() - start), "net_evals": float(search.evaluations)}
+
+
+def unwarp_ms(scenes: Scenes) -> float:
+    from omnidrl.data.unwarp import Unwarper
+
+    unwarper = Unwarper(scenes.camera)
+    images = [scenes.images[i].permute(1, 2, 0).contiguous().numpy() for i in range(len(scenes))]
+    unwarper.unwarp(images[0])  # builds the remap tables once
+    start = time.perf_counter()
+    for img in images:
+        unwarper.unwarp(img)
+    return 1e3 * (time.perf_counter() - start) / len(images)
+
+
+def md_table(header: list[str], rows: list[list[str]]) -> str:
+    return "\n".join(["| " + " | ".join(header) + " |", "|---" * len(header) + "|"] + ["| " + " | ".join(r) + " |" for r in rows])
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--checkpoint", type=Path, default=REPO / "logs" / "paper" / "ours-s0" / "checkpoint.pt")
+    p.add_argument("--images", type=int, default=24, help="scenes per image size")
+    p.add_argument("--sizes", type=int, nargs="+", default=[480, 640, 960, 1280])
+    p.add_argument("--batches", type=int, nargs="+", default=[16, 64, 256])
+    p.add_argument("--env-steps", type=int, default=30)
+    p.add_argument("--exhaustive-images", type=int, default=3, help="the exhaustive search is slow: images it times")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", type=Path, default=REPO / "logs" / "speed")
+    p.add_argument("--quick", action="store_true", help="3 scenes, sizes 480 and 640, batches 16 and 64")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.images, args.sizes, args.batches, args.env_steps, args.exhaustive_images = 3, [480, 640], [16, 64], 5, 1
+    torch.set_num_threads(args.threads)
+    preset, weights, agent_name = load_agent(args.checkpoint)
+    result: dict = {"agent": agent_name, "threads": args.threads, "machine": platform.platform(), "torch": torch.__version__,
+                    "images_per_size": args.images, "crop_size": preset.crop_size}
+
+    # 1. every method at 640
+    scenes = {640: Scenes(640, args.images)}
+    agent, env, net = agent_rate(scenes[640], preset, weights)
+    methods = {"agent (multi-task, test protocol)": agent}
+    for mode, label in (("distorted", "HOG on the distorted image"), ("panorama", "HOG on the unwarped panorama")):
+        methods[label] = hog_rate(scenes[640], mode)
+    methods["exhaustive search (agent's classifier)"] = exhaustive_rate(scenes[640], env, net, min(args.exhaustive_images, args.images))
+    result["methods_640"] = methods
+    result["unwarp_ms_640"] = unwarp_ms(scenes[640])
+    rows = [[name, f"{m['detections_per_s']:.2f}", f"{m['net_evals']:.0f}", f"{m['unwarp_ms']:.1f}" if "unwarp_ms" in m else "–"]
+            for name, m in methods.items()]
+    text = ["**Methods, 640×640**", "", md_table(["method", "detections/s", "evaluations / detection (network or HOG windows)", "unwarp ms"], rows),
+            "", f"Unwarping alone (`Unwarper`, 1024×256 panorama, OpenCV remap): {result['unwarp_ms_640']:.1f} ms per 640×640 image; "
+            "the HOG panorama row unwarps to its own 2048-pixel-wide square-pixel panorama (its unwarp ms)."]
+
+    # 2. image size
+    sizes = {}
+    for size in args.sizes:
+        s = scenes.get(size) or Scenes(size, args.images)
+        a = agent if size == 640 else agent_rate(s, preset, weights)[0]
+        sizes[size] = {"render_ms": 1e3 * s.render_s, "unwarp_ms": unwarp_ms(s), "env_steps_per_s": env_rate(s, preset, 64, args.env_steps),
+                       "agent_detections_per_s": a["detections_per_s"], "hog_panorama_detections_per_s": hog_rate(s, "panorama")["detections_per_s"]}
+    result["image_size"] = sizes
+    rows = [[f"{k}×{k}", f"{v['render_ms']:.0f}", f"{v['unwarp_ms']:.1f}", f"{v['env_steps_per_s']:.0f}", f"{v['agent_detections_per_s']:.2f}",
+             f"{v['hog_panorama_detections_per_s']:.2f}"] for k, v in sizes.items()]
+    text += ["", "**Image size**", "", md_table(["image", "render ms", "unwarp ms", "env slot steps/s (N = 64)", "agent det/s", "HOG panorama det/s"], rows)]
+
+    # 3. batch size
+    batches = {}
+    for n in args.batches:
+        batches[n] = {"env_steps_per_s": env_rate(scenes[640], preset, n, args.env_steps),
+                      "agent_detections_per_s": agent_rate(scenes[640], preset, weights, num_envs=n)[0]["detections_per_s"]}
+    result["batch_size"] = batches
+    rows = [[str(n), f"{v['env_steps_per_s']:.0f}", f"{v['agent_detections_per_s']:.2f}"] for n, v in batches.items()]
+    text += ["", "**Batch size (640×640)**", "", md_table(["slots N", "env slot steps/s", "agent det/s"], rows),
+             "", f"Agent: {agent_name}; {args.images} scenes per size; torch threads {args.threads}; {result['machine']}."]
+    md = "\n".join(text)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "speed.md").write_text(md + "\n")
+    (args.out / "speed.json").write_text(json.dumps(result, indent=2))
+    print(md)
+    print(f"wrote {args.out}/speed.md and speed.json")
+    return result
+
+
+if __name__ == "__main__":
+    main()
