@@ -106,11 +106,14 @@ PRESETS: dict[str, Preset] = {
     "smoke": Preset(
         name="smoke", crop_size=48, num_envs=4, total_frames=96, frames_per_batch=16, updates_per_batch=2,
         warmup_frames=16, buffer_size=512, batch_size=8, target_update=10, anneal_frames=64, history_length=2,
-        demo_frames=16, eval_images=2, checkpoint_every=48,
+        demo_frames=16, eval_every=48, eval_images=2, checkpoint_every=48,
     ),
     # the CPU default: at most 30 minutes on a 2-core machine (one core per run)
+    # (rectified crops: a person looks the same, upright, at every azimuth, which the CNN learns far sooner than the
+    # rotated person of the paper's enclosing crop; see the README's results)
     "quick": Preset(name="quick", total_frames=80_000, updates_per_batch=12, lr=2.5e-4, buffer_size=40_000,
-                    anneal_frames=50_000, demo_frames=5_000, guided=(0.5, 0.05), expert_margin=2.0),
+                    anneal_frames=50_000, demo_frames=5_000, guided=(0.5, 0.05), expert_margin=2.0, crop_mode="rectified",
+                    eval_every=16_000, eval_images=46),
     # the paper's scale, for a GPU: 224x224 crops, about 1e6 steps, C = 15000, lr 1e-4
     "paper": Preset(
         name="paper", crop_size=224, num_envs=32, total_frames=1_000_000, frames_per_batch=128, updates_per_batch=32,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import os
+import signal
 import shutil
 import socket
 import subprocess
@@ -361,7 +362,9 @@ def saving_server(tmp_path):
         pytest.skip("the rerun executable is not installed")
     port, out = _free_port(), tmp_path / "server.rrd"
     env = dict(os.environ, RERUN_APP_ONLY="true")
-    proc = subprocess.Popen([exe, "--bind", "127.0.0.1", "--port", str(port), "--save", str(out)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    # its own process group: the `rerun` entry point starts the real server as a child, which must go too
+    proc = subprocess.Popen([exe, "--bind", "127.0.0.1", "--port", str(port), "--save", str(out)], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         deadline = time.monotonic() + 30
         while True:
@@ -373,7 +376,10 @@ def saving_server(tmp_path):
             time.sleep(0.05)
         yield port, out
     finally:
-        proc.terminate()
+        try:
+            os.killpg(proc.pid, signal.SIGTERM)
+        except ProcessLookupError:
+            pass
         proc.wait(timeout=30)
 
 

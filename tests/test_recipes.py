@@ -156,6 +156,11 @@ def test_multitask_resume(runs):
     # the progress bar of the resumed run starts at frame 48 of 96: it collected only the missing 48 frames
     counts = [int(m) for m in re.findall(r"\b(\d+)/96\b", res.stderr)]
     assert counts and counts[0] == 48 and counts[-1] == 96, res.stderr[-2000:]
+    # the learning curve survives the resume: the first run's evaluation at 48, the second's at 96, then the final one
+    curve = json.loads((runs.base / "multitask" / "metrics.json").read_text())["curve"]
+    assert [p["frames"] for p in curve] == [48, 96, 96]
+    assert all(0 <= p["correct_pct"] <= 100 and 0 <= p["avg_iou"] <= 1 for p in curve)
+    assert curve[0]["images"] == 1 and curve[-1]["images"] == 1  # the preset's eval_images (2) capped by the 1 test image
 
 
 def test_ddqn_smoke(runs):
