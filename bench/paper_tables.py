@@ -14,8 +14,8 @@ again, so an interrupted reproduction continues where it stopped. Methods:
 ``dqn``            ``recipes/ddqn.py`` (the same without the classification branch)
 ``sota``           ``recipes/caicedo.py`` (Caicedo & Lazebnik on the distorted image)
 ``sotau``          ``recipes/caicedo.py --unwarp`` (the same on the unwarped panorama)
-``hog``            ``recipes/hog.py`` (OpenCV's HOG people detector, distorted image)
-``hogu``           ``recipes/hog.py --unwarp`` (HOG on the unwarped panorama)
+``hog``            ``recipes/hog.py --mode distorted`` (OpenCV's HOG people detector, distorted image)
+``hogu``           ``recipes/hog.py --mode panorama`` (HOG on the unwarped panorama)
 ``exhaustive``     ``recipes/exhaustive.py`` (ours' classifier over a dense grid of boxes)
 ``oracle``         ``recipes/evaluate.py --policy oracle`` (the greedy IoU oracle, a bound)
 =================  ======================================================================
@@ -54,8 +54,8 @@ METHODS = {
     "dqn": ("DQN only", "ddqn.py", [], True),
     "sota": ("Caicedo, distorted (SotA)", "caicedo.py", [], True),
     "sotau": ("Caicedo, unwarped (SotAU)", "caicedo.py", ["--unwarp"], True),
-    "hog": ("HOG, distorted", "hog.py", [], False),
-    "hogu": ("HOG, unwarped", "hog.py", ["--unwarp"], False),
+    "hog": ("HOG, distorted", "hog.py", ["--mode", "distorted", "--no-progress"], False),
+    "hogu": ("HOG, unwarped", "hog.py", ["--mode", "panorama", "--no-progress"], False),
     "exhaustive": ("Exhaustive search (ours' classifier)", "exhaustive.py", [], True),
     "oracle": ("Greedy IoU oracle (bound)", "evaluate.py", ["--policy", "oracle"], False),
 }
@@ -91,7 +91,7 @@ def command(method: str, seed: int | None, args, runs: Path) -> list[str]:
     if method in TRAINED:
         cmd += ["--preset", args.preset, "--seed", str(seed), "--no-progress"]
     elif method == "exhaustive":
-        cmd += ["--checkpoint", str(run_dir(runs, "ours", seed) / "checkpoint.pt")]
+        cmd += ["--checkpoint", str(run_dir(runs, "ours", seed) / "checkpoint.pt"), "--images", str(args.exhaustive_images), "--no-progress"]
     elif method == "oracle":
         cmd += ["--preset", args.preset, "--no-record"]
     return cmd
@@ -182,6 +182,7 @@ def main(argv=None) -> dict:
     p.add_argument("--preset", default="quick")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    p.add_argument("--exhaustive-images", type=int, default=0, help="the exhaustive search on the first N test images only (0: all)")
     p.add_argument("--jobs", type=int, default=1, help="runs at a time (each with --threads torch threads)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--tables-only", action="store_true", help="do not run anything; tabulate what is there")

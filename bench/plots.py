@@ -76,13 +76,12 @@ def gallery(checkpoint: Path, data: str, images: int, out: Path, tile: int = 320
     from omnidrl.data import get_dataset
     from omnidrl.evaluation import evaluate
     from omnidrl.geometry import box_outline
-    from omnidrl.training import (classifier_scorer, first_images, get_preset, load_checkpoint, make_actor,
+    from omnidrl.training import (classifier_scorer, first_images, load_checkpoint, make_actor, preset_from_config,
                                   make_classifier, make_env, make_network)
 
     state = load_checkpoint(checkpoint)
     config = state["config"]
-    fields = {k: (tuple(v) if isinstance(v, list) else v) for k, v in config["preset"].items()}
-    preset = get_preset(fields.pop("name")).replace(**fields)
+    preset = preset_from_config(config)
     test = first_images(get_dataset(data).split("test"), images)
     env = make_env(test, preset, mode="eval", num_envs=min(64, 6 * len(test)))
     net = make_network(config["network"], env, preset)

@@ -64,12 +64,11 @@ class Scenes:
 
 
 def load_agent(checkpoint: Path | None):
-    from omnidrl.training import get_preset, load_checkpoint
+    from omnidrl.training import get_preset, load_checkpoint, preset_from_config
 
     if checkpoint is not None and checkpoint.is_file():
         state = load_checkpoint(checkpoint)
-        fields = {k: (tuple(v) if isinstance(v, list) else v) for k, v in state["config"]["preset"].items()}
-        return get_preset(fields.pop("name")).replace(**fields), state["network"], str(checkpoint)
+        return preset_from_config(state["config"]), state["network"], str(checkpoint)
     return get_preset("quick"), None, "untrained multi-task network"
 
 

@@ -139,14 +139,13 @@ class Detector:
         file for one that is not a checkpoint, was trained on another environment, or does not
         fit the network its own configuration describes.
         """
-        from .training import classifier_scorer, get_preset, load_checkpoint, make_actor, make_classifier, make_network
+        from .training import classifier_scorer, load_checkpoint, make_actor, make_classifier, make_network, preset_from_config
 
         state = load_checkpoint(path)
         try:
             config = state["config"]
             kind, network = config["env"], config["network"]
-            fields = {k: (tuple(v) if isinstance(v, list) else v) for k, v in config["preset"].items()}
-            preset = get_preset(fields.pop("name")).replace(**fields)
+            preset = preset_from_config(config)
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"{path}: not a checkpoint of an OmniDRL training recipe ({type(exc).__name__}: {exc})") from None
         if kind != "omni":

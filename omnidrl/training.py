@@ -34,6 +34,7 @@ __all__ = [
     "Preset",
     "PRESETS",
     "get_preset",
+    "preset_from_config",
     "make_env",
     "make_network",
     "make_actor",
@@ -127,6 +128,16 @@ def get_preset(name: str, **overrides) -> Preset:
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
     return PRESETS[name].replace(**overrides) if overrides else PRESETS[name]
+
+
+def preset_from_config(config: dict) -> Preset:
+    """The preset a checkpoint's ``config`` recorded: its named preset with every stored field
+    (so a checkpoint keeps the crop size, crop mode and episode rules it was trained with)."""
+    try:
+        fields = {k: (tuple(v) if isinstance(v, list) else v) for k, v in config["preset"].items()}
+        return get_preset(fields.pop("name")).replace(**fields)
+    except (KeyError, TypeError, AttributeError) as exc:
+        raise ValueError(f"the checkpoint's configuration has no valid preset ({type(exc).__name__}: {exc})") from None
 
 
 # ---------------------------------------------------------------------- environment

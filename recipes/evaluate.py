@@ -23,6 +23,7 @@ from omnidrl.training import (
     classifier_scorer,
     first_images,
     get_preset,
+    preset_from_config,
     load_checkpoint,
     make_actor,
     make_classifier,
@@ -60,7 +61,10 @@ def main(argv=None) -> dict:
         except (FileNotFoundError, ValueError) as exc:
             sys.exit(f"error: {exc}")
         config = state["config"]
-        preset = get_preset(config["preset"]["name"]).replace(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in config["preset"].items()})
+        try:
+            preset = preset_from_config(config)
+        except ValueError as exc:
+            sys.exit(f"error: {args.checkpoint}: {exc}")
         kind, data = config["env"], args.data or config["data"]
         out = Path(args.out or Path(args.checkpoint).parent)
         name = f"{config['recipe']} ({config['network']}, {kind})"

@@ -1,5 +1,7 @@
 """Fixtures shared by the test files."""
 
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -12,3 +14,30 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+TINY_BOXES = [(2.0, 0.4, 0.0, 0.6, 1.7), (2.5, -1.2, 0.0, 0.6, 1.7), (1.8, 2.5, 0.0, 0.6, 1.7), (2.2, -0.3, 0.0, 0.6, 1.7)]
+
+
+@pytest.fixture(scope="session")
+def write_tiny_dataset():
+    """A writer of a tiny dataset: four 96 × 96 images (camera 1.3 m up), one painted pedestrian
+    each, the first ``train`` in the train split and the rest in the test split."""
+    from omnidrl.camera import UnifiedCamera, look_down_pose
+    from omnidrl.data.dataset import ImageRecord, PersonRecord, write_dataset
+    from omnidrl.geometry import box_mask
+
+    def write(root: Path, train: int = 3, size: int = 96) -> Path:
+        f = 0.375 * size
+        cam = UnifiedCamera.from_opencv([[f, 0, size / 2], [0, f, size / 2], [0, 0, 1]], [0, 0, 0, 0], 0.9, (size, size), look_down_pose(1.3))
+        records, images = [], []
+        for i, box in enumerate(TINY_BOXES):
+            img = torch.full((3, size, size), 60, dtype=torch.uint8)
+            mask = box_mask(cam, torch.tensor(box, dtype=torch.float64))
+            img[0][mask], img[1][mask] = 220, 40
+            images.append(img)
+            records.append(ImageRecord(file=f"{i:04d}.png", split="train" if i < train else "test", people=[PersonRecord(box=box)]))
+        write_dataset(root, cam, records, images, progress=False, name="tiny")
+        return root
+
+    return write

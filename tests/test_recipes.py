@@ -17,31 +17,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from omnidrl.camera import UnifiedCamera, look_down_pose
-from omnidrl.data.dataset import ImageRecord, PersonRecord, write_dataset
-from omnidrl.geometry import box_mask
 
 REPO = Path(__file__).resolve().parents[1]
 RECIPES = REPO / "recipes"
 METRIC_KEYS = {"avg_steps", "avg_iou", "correct_pct", "rmse_rho", "rmse_beta", "std_rho", "std_beta", "train_steps", "detections_per_s"}
 TIMEOUT = 300  # seconds per subprocess; a smoke run takes a few seconds
-SIZE = 96
-
-
-def write_tiny_dataset(root: Path) -> Path:
-    """Three training images and one test image, one painted pedestrian each."""
-    f = 0.375 * SIZE
-    cam = UnifiedCamera.from_opencv([[f, 0, SIZE / 2], [0, f, SIZE / 2], [0, 0, 1]], [0, 0, 0, 0], 0.9, (SIZE, SIZE), look_down_pose(1.3))
-    boxes = [(2.0, 0.4, 0.0, 0.6, 1.7), (2.5, -1.2, 0.0, 0.6, 1.7), (1.8, 2.5, 0.0, 0.6, 1.7), (2.2, -0.3, 0.0, 0.6, 1.7)]
-    records, images = [], []
-    for i, box in enumerate(boxes):
-        img = torch.full((3, SIZE, SIZE), 60, dtype=torch.uint8)
-        mask = box_mask(cam, torch.tensor(box, dtype=torch.float64))
-        img[0][mask], img[1][mask] = 220, 40
-        images.append(img)
-        records.append(ImageRecord(file=f"{i:04d}.png", split="train" if i < 3 else "test", people=[PersonRecord(box=box)]))
-    write_dataset(root, cam, records, images, progress=False, name="tiny")
-    return root
 
 
 class Runs:
@@ -86,7 +66,7 @@ class Runs:
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
+def runs(tmp_path_factory, write_tiny_dataset):
     base = tmp_path_factory.mktemp("recipes")
     data = write_tiny_dataset(base / "tiny")
     r = Runs(base)
