@@ -73,6 +73,8 @@ PAPER = {
     "hogu": {"correct_pct": 68.6},
 }
 
+PAPER_LABELS = {"hog": "Faster R-CNN, distorted", "hogu": "Faster R-CNN, unwarped"}
+
 TABLE_I = [("rmse_rho", "RMSE ρ (m)", "{:.3f}"), ("std_rho", "std ρ (m)", "{:.3f}"),
            ("rmse_beta", "RMSE β (rad)", "{:.4f}"), ("std_beta", "std β (rad)", "{:.4f}")]
 TABLE_II = [("avg_steps", "avg steps", "{:.2f}"), ("avg_iou", "avg IoU", "{:.3f}"), ("correct_pct", "correct %", "{:.1f}"),
@@ -141,6 +143,9 @@ def metrics_of(runs: Path, method: str, seed: int | None) -> dict | None:
     return None
 
 
+EMPTY = {"mean": None, "std": None, "n": 0}
+
+
 def summary(values: list[float]) -> dict:
     vals = [v for v in values if isinstance(v, (int, float)) and v is not None and math.isfinite(v)]
     if not vals:
@@ -161,10 +166,10 @@ def table(title: str, methods: list[str], columns, results: dict, with_paper: bo
         if m not in results:
             continue
         r = results[m]
-        lines.append(f"| {METHODS[m][0]} | {r['n']} | " + " | ".join(fmt_cell(r["summary"][k], f) for k, _, f in columns) + " |")
+        lines.append(f"| {METHODS[m][0]} | {r['n']} | " + " | ".join(fmt_cell(r["summary"].get(k, EMPTY), f) for k, _, f in columns) + " |")
         if with_paper and m in PAPER:
             cells = [f.format(PAPER[m][k]) if k in PAPER[m] else "–" for k, _, f in columns]
-            lines.append(f"| *paper: {METHODS[m][0]}* | – | " + " | ".join(cells) + " |")
+            lines.append(f"| *paper: {PAPER_LABELS.get(m, METHODS[m][0])}* | – | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

@@ -51,10 +51,10 @@ def plot_curves(curves: dict[str, list[list[dict]]], out: Path) -> Path:
             for curve in seeds:
                 x = np.array([p["frames"] for p in curve], dtype=float)
                 y = np.array([p[key] for p in curve], dtype=float)
-                ax.plot(x, y, color=color, alpha=0.35, linewidth=1)
+                ax.plot(x, y, color=color, alpha=0.35, linewidth=1, marker="." if len(x) > 1 else "o")
                 grid = x if grid is None or len(x) < len(grid) else grid
             mean = np.mean([np.interp(grid, [p["frames"] for p in c], [p[key] for p in c]) for c in seeds], axis=0)
-            ax.plot(grid, mean, color=color, linewidth=2.2, label=f"{METHODS[method][0]} ({len(seeds)} seed{'s' * (len(seeds) > 1)})")
+            ax.plot(grid, mean, color=color, linewidth=2.2, marker="o", markersize=3, label=f"{METHODS[method][0]} ({len(seeds)} seed{'s' * (len(seeds) > 1)})")
             ax.set_xlabel("training frames")
             ax.set_ylabel(label)
             ax.grid(alpha=0.3)

@@ -21,7 +21,7 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 RECIPES = REPO / "recipes"
 METRIC_KEYS = {"avg_steps", "avg_iou", "correct_pct", "rmse_rho", "rmse_beta", "std_rho", "std_beta", "train_steps", "detections_per_s"}
-TIMEOUT = 300  # seconds per subprocess; a smoke run takes a few seconds
+TIMEOUT = 900  # seconds per subprocess; a smoke run takes a few seconds, far more on a loaded machine
 
 
 class Runs:
