@@ -5,8 +5,8 @@
 
 ``training_curves.png``: correct % and average IoU against training frames, from the periodic
 evaluations each training run stores in its ``metrics.json`` (``curve``; the preset's
-``eval_every`` and ``eval_images``, and the full test split at the end); one thin line per
-seed, the mean in bold.
+``eval_every`` and ``eval_images``): one thin line per seed, the mean in bold, and each run's
+final evaluation on the whole test split as a diamond.
 
 ``gallery.png``: test images of synth-921 with the ground truth outline (green), the agent's
 triggered box (red, with its IoU) or its last box when it did not trigger (orange), run with
@@ -39,6 +39,8 @@ def load_curves(runs: Path) -> dict[str, list[list[dict]]]:
 
 
 def plot_curves(curves: dict[str, list[list[dict]]], out: Path) -> Path:
+    """Periodic evaluations (test subset) as lines, thin per seed and bold for their mean; each
+    run's final evaluation on the whole test split as a diamond."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -47,21 +49,26 @@ def plot_curves(curves: dict[str, list[list[dict]]], out: Path) -> Path:
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), dpi=110)
     for (method, seeds), color in zip(curves.items(), plt.rcParams["axes.prop_cycle"].by_key()["color"]):
         for ax, key, label in ((axes[0], "correct_pct", "correct %"), (axes[1], "avg_iou", "avg IoU")):
-            grid = None
-            for curve in seeds:
-                x = np.array([p["frames"] for p in curve], dtype=float)
-                y = np.array([p[key] for p in curve], dtype=float)
-                ax.plot(x, y, color=color, alpha=0.35, linewidth=1, marker="." if len(x) > 1 else "o")
-                grid = x if grid is None or len(x) < len(grid) else grid
-            mean = np.mean([np.interp(grid, [p["frames"] for p in c], [p[key] for p in c]) for c in seeds], axis=0)
-            ax.plot(grid, mean, color=color, linewidth=2.2, marker="o", markersize=3, label=f"{METHODS[method][0]} ({len(seeds)} seed{'s' * (len(seeds) > 1)})")
+            periodic = [c[:-1] for c in seeds if len(c) > 1]  # the last point is the final, full-split evaluation
+            for curve in periodic:
+                ax.plot([p["frames"] for p in curve], [p[key] for p in curve], color=color, alpha=0.35, linewidth=1, marker=".")
+            if periodic:
+                grid = min((np.array([p["frames"] for p in c], dtype=float) for c in periodic), key=len)
+                mean = np.mean([np.interp(grid, [p["frames"] for p in c], [p[key] for p in c]) for c in periodic], axis=0)
+                ax.plot(grid, mean, color=color, linewidth=2.2, marker="o", markersize=3,
+                        label=f"{METHODS[method][0]} ({len(periodic)} seed{'s' * (len(periodic) > 1)})")
+            finals = [c[-1] for c in seeds]
+            ax.scatter([p["frames"] for p in finals], [p[key] for p in finals], color=color, marker="D", s=28, zorder=3,
+                       label=None if periodic else METHODS[method][0])
             ax.set_xlabel("training frames")
             ax.set_ylabel(label)
             ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8, loc="upper left")
     axes[0].set_title("correct detections (IoU ≥ 0.6)")
     axes[1].set_title("average IoU of the detections")
-    fig.tight_layout()
+    fig.text(0.5, 0.005, "lines: evaluations on a 46-image test subset during training; diamonds: each run's final "
+             "evaluation on the whole test split", ha="center", fontsize=8)
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
     out.mkdir(parents=True, exist_ok=True)
     path = out / "training_curves.png"
     fig.savefig(path)
