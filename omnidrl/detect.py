@@ -139,7 +139,7 @@ class Detector:
         file for one that is not a checkpoint, was trained on another environment, or does not
         fit the network its own configuration describes.
         """
-        from .training import classifier_scorer, load_checkpoint, make_actor, make_classifier, make_network, preset_from_config
+        from .training import classifier_scorer, load_checkpoint, load_weights, make_actor, make_classifier, make_network, preset_from_config
 
         state = load_checkpoint(path)
         try:
@@ -155,12 +155,7 @@ class Detector:
                        box_features=preset.box_features, max_steps=preset.max_steps)
         detector = cls(camera, None, None, env_options=options, device=device, **kwargs)
         probe = detector._env(torch.zeros(1, 3, camera.height, camera.width, dtype=torch.uint8))
-        net = make_network(network, probe, preset)
-        try:
-            net.load_state_dict(state["network"])
-        except (RuntimeError, KeyError) as exc:
-            raise ValueError(f"{path}: its weights do not fit a {network} network for {preset.crop_size}x{preset.crop_size} "
-                             f"crops with these inputs ({str(exc).splitlines()[0]})") from None
+        net = load_weights(make_network(network, probe, preset), state["network"], path, preset)
         net.to(detector.device).eval()
         detector.policy = make_actor(net, probe)
         detector.scorer = classifier_scorer(make_classifier(net)) if network == "multitask" else None

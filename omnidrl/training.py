@@ -35,6 +35,7 @@ __all__ = [
     "PRESETS",
     "get_preset",
     "preset_from_config",
+    "load_weights",
     "make_env",
     "make_network",
     "make_actor",
@@ -128,6 +129,17 @@ def get_preset(name: str, **overrides) -> Preset:
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
     return PRESETS[name].replace(**overrides) if overrides else PRESETS[name]
+
+
+def load_weights(net: torch.nn.Module, weights: dict, source, preset: Preset) -> torch.nn.Module:
+    """``net.load_state_dict(weights)``; a mismatch (another network, crop size or inputs) is a
+    :class:`ValueError` naming ``source`` (the checkpoint's path)."""
+    try:
+        net.load_state_dict(weights)
+    except (RuntimeError, KeyError) as exc:
+        raise ValueError(f"{source}: its weights do not fit a {type(net).__name__} for {preset.crop_size}x{preset.crop_size} "
+                         f"crops with these inputs ({str(exc).splitlines()[0]})") from None
+    return net
 
 
 def preset_from_config(config: dict) -> Preset:

@@ -23,6 +23,7 @@ from omnidrl.training import (
     classifier_scorer,
     first_images,
     get_preset,
+    load_weights,
     preset_from_config,
     load_checkpoint,
     make_actor,
@@ -93,12 +94,10 @@ def main(argv=None) -> dict:
                    device=args.device, unwarper=unwarper)
 
     if state is not None:
-        net = make_network(state["config"]["network"], env, preset)
         try:
-            net.load_state_dict(state["network"])
-        except RuntimeError as exc:
-            sys.exit(f"error: {args.checkpoint} does not fit a {state['config']['network']} network with crop size "
-                     f"{preset.crop_size} and these inputs ({str(exc).splitlines()[0]})")
+            net = load_weights(make_network(state["config"]["network"], env, preset), state["network"], args.checkpoint, preset)
+        except ValueError as exc:
+            sys.exit(f"error: {exc}")
         net.to(args.device).eval()
         policy = make_actor(net, env)
         scorer = classifier_scorer(make_classifier(net)) if state["config"]["network"] == "multitask" else None

@@ -27,7 +27,7 @@ from omnidrl.data import get_dataset
 from omnidrl.data.dataset import DatasetError
 from omnidrl.evaluation import format_paper_table
 from omnidrl.geometry import box_overlap
-from omnidrl.training import first_images, load_checkpoint, make_env, make_network, preset_from_config, write_json
+from omnidrl.training import first_images, load_checkpoint, load_weights, make_env, make_network, preset_from_config, write_json
 
 
 def parse_sizes(text: str) -> tuple[tuple[float, float], ...]:
@@ -94,12 +94,10 @@ def main(argv=None) -> dict:
     out = Path(args.out or f"logs/exhaustive-{Path(args.checkpoint).resolve().parent.name}")
 
     env = make_env(test_set, preset, kind="omni", mode="eval", num_envs=1, device=args.device)
-    net = make_network("multitask", env, preset)
     try:
-        net.load_state_dict(state["network"])
-    except RuntimeError as exc:
-        sys.exit(f"error: {args.checkpoint} does not fit a multitask network with crop size {preset.crop_size} "
-                 f"({str(exc).splitlines()[0]})")
+        net = load_weights(make_network("multitask", env, preset), state["network"], args.checkpoint, preset)
+    except ValueError as exc:
+        sys.exit(f"error: {exc}")
     net.to(args.device).eval()
     try:
         search = ExhaustiveSearch(env, net, exhaustive_grid(spec), batch_size=args.batch_size)
