@@ -73,27 +73,45 @@ class ExpertMarginLoss(LossModule):
         value_network: a module writing ``action_value`` (e.g. the QValueActor).
         margin: the margin (DQfD uses 0.8).
         expert_key: the one-hot expert action entry.
+        iou_threshold: labels that trigger below this IoU (read from ``iou_key``) are left
+            out. The oracle triggers there only because no move gains, e.g. on a box that
+            overlaps nobody: that is no example to copy (it would teach triggering on the
+            background, which costs −η), so only the TD loss learns from those states.
+            None keeps every label.
+        iou_key: the current IoU entry (..., 1).
 
     ``forward(batch)`` returns ``loss_margin`` and ``expert_agreement`` (the fraction of
-    samples whose greedy action is the expert's); the input is not modified.
+    the kept samples whose greedy action is the expert's) and ``expert_kept`` (the
+    fraction of samples kept); the input is not modified.
     """
 
-    def __init__(self, value_network: TensorDictModule, margin: float = 0.8, expert_key: str = "expert_action") -> None:
+    def __init__(self, value_network: TensorDictModule, margin: float = 0.8, expert_key: str = "expert_action",
+                 iou_threshold: float | None = 0.6, iou_key: str = "iou") -> None:
         super().__init__()
         if margin < 0:
             raise ValueError(f"margin must be >= 0, got {margin}")
+        if iou_threshold is not None and not 0 < iou_threshold <= 1:
+            raise ValueError(f"iou_threshold must be in (0, 1] or None, got {iou_threshold}")
         self.value_network = value_network
         self.margin = margin
         self.expert_key = expert_key
+        self.iou_threshold, self.iou_key = iou_threshold, iou_key
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         if self.expert_key not in tensordict.keys():
             raise KeyError(f"ExpertMarginLoss needs '{self.expert_key}' in the batch (collect with an expert labeller)")
         q = self.value_network(tensordict.select(*self.value_network.in_keys).copy()).get("action_value")
         expert = tensordict.get(self.expert_key).to(torch.float32)
+        keep = torch.ones(q.shape[:-1], dtype=torch.bool, device=q.device)
+        if self.iou_threshold is not None:
+            if self.iou_key not in tensordict.keys():
+                raise KeyError(f"ExpertMarginLoss needs '{self.iou_key}' in the batch to leave out triggers below IoU {self.iou_threshold}")
+            iou = tensordict.get(self.iou_key).reshape(q.shape[:-1])
+            keep = ~((expert.argmax(-1) == expert.shape[-1] - 1) & (iou < self.iou_threshold))
+        weight = keep.to(q.dtype)
         q_expert = (q * expert).sum(-1)
         augmented = q + self.margin * (1 - expert)
-        loss = (augmented.max(-1).values - q_expert).mean()
+        loss = ((augmented.max(-1).values - q_expert) * weight).sum() / weight.sum().clamp_min(1.0)
         with torch.no_grad():
-            agree = (q.argmax(-1) == expert.argmax(-1)).to(q.dtype).mean()
-        return TensorDict({"loss_margin": loss, "expert_agreement": agree}, batch_size=[])
+            agree = ((q.argmax(-1) == expert.argmax(-1)).to(q.dtype) * weight).sum() / weight.sum().clamp_min(1.0)
+        return TensorDict({"loss_margin": loss, "expert_agreement": agree, "expert_kept": weight.mean().detach()}, batch_size=[])

@@ -22,6 +22,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.modules import EGreedyModule, QValueActor
 from torchrl.objectives import DQNLoss, HardUpdate
+from tqdm.auto import tqdm
 
 from .envs import OmniDetectionEnv
 from .io import atomic_write
@@ -36,12 +37,16 @@ __all__ = [
     "get_preset",
     "preset_from_config",
     "load_weights",
+    "parse_overrides",
     "make_env",
     "make_network",
     "make_actor",
     "make_classifier",
     "make_exploration",
     "make_expert_modules",
+    "make_oracle",
+    "make_start_crops",
+    "start_crops_per_batch",
     "make_dqn_loss",
     "make_replay_buffer",
     "REPLAY_KEYS",
@@ -89,8 +94,11 @@ class Preset:
     guided: tuple[float, float] = (0.0, 0.0)  # guided exploration: P(oracle's positive action), annealed over
     guided_frames: int = 50_000  # frames
     expert_margin: float = 0.0  # weight of DQfD's large-margin loss on the oracle's labels (0: off)
+    expert_trigger_iou: float = 0.0  # the IoU at which the labelling oracle triggers (0: the env's tau)
     cls_mode: str = "alternate"  # "alternate" (the paper) or "sum"
     cls_weight: float = 1.0
+    cls_start_crops: int = 0  # crops of jittered test starts on training images, for the classifier (0: off)
+    cls_start_fraction: float = 0.5  # the share of each classifier batch drawn from those crops
     eval_every: int = 0  # frames between evaluations on a test subset (0: only at the end)
     eval_images: int = 0  # images of that subset (0: the whole test split)
     checkpoint_every: int = 20_000  # frames
@@ -114,8 +122,8 @@ PRESETS: dict[str, Preset] = {
     # (rectified crops: a person looks the same, upright, at every azimuth, which the CNN learns far sooner than the
     # rotated person of the paper's enclosing crop; see the README's results)
     "quick": Preset(name="quick", total_frames=80_000, updates_per_batch=12, lr=2.5e-4, buffer_size=40_000,
-                    anneal_frames=50_000, demo_frames=5_000, guided=(0.5, 0.05), expert_margin=2.0, crop_mode="rectified",
-                    eval_every=16_000, eval_images=46),
+                    anneal_frames=50_000, demo_frames=5_000, guided=(0.5, 0.05), expert_margin=2.0, expert_trigger_iou=0.8,
+                    cls_start_crops=6_000, crop_mode="rectified", eval_every=16_000, eval_images=46),
     # the paper's scale, for a GPU: 224x224 crops, about 1e6 steps, C = 15000, lr 1e-4
     "paper": Preset(
         name="paper", crop_size=224, num_envs=32, total_frames=1_000_000, frames_per_batch=128, updates_per_batch=32,
@@ -129,6 +137,37 @@ def get_preset(name: str, **overrides) -> Preset:
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
     return PRESETS[name].replace(**overrides) if overrides else PRESETS[name]
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """``["field=value", ...]`` (the recipes' ``--set``) as preset overrides, each value parsed
+    as its field's type (tuples comma-separated). Unknown fields and bad values are a
+    :class:`ValueError` naming the item."""
+    fields = {f.name: f for f in dataclasses.fields(Preset)}
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or key not in fields or key == "name":
+            raise ValueError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {sorted(set(fields) - {'name'})}")
+        default = getattr(PRESETS["smoke"], key)
+        try:
+            if isinstance(default, bool):
+                if text.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(text)
+                value: Any = text.lower() in ("true", "1")
+            elif isinstance(default, tuple):
+                value = tuple(type(d)(v) for d, v in zip(default, text.split(",", len(default) - 1)))
+                if len(value) != len(default):
+                    raise ValueError(text)
+            else:
+                value = type(default)(text)
+        except ValueError:
+            raise ValueError(f"--set {item!r}: {key} takes a {type(default).__name__} like {default!r}") from None
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"--set {item!r}: {key} must be finite")
+        out[key] = value
+    return out
 
 
 def load_weights(net: torch.nn.Module, weights: dict, source, preset: Preset) -> torch.nn.Module:
@@ -163,8 +202,11 @@ def make_env(
     device: str | torch.device = "cpu",
     seed: int = 0,
     unwarper=None,
+    images: torch.Tensor | None = None,
 ) -> BoxSearchEnv:
     """An environment over ``dataset`` (an :class:`omnidrl.data.OmniDataset`).
+
+    ``images``: the dataset's images if already loaded (``dataset.load_images()``).
 
     ``kind``: ``"omni"`` (:class:`OmniDetectionEnv`), ``"image"`` (Caicedo on the distorted
     image, "SotA") or ``"panorama"`` (Caicedo on the unwarped panorama, "SotAU"; needs
@@ -182,7 +224,10 @@ def make_env(
         seed=seed,
     )
     boxes, valid = dataset.boxes()
-    images = dataset.load_images()
+    if images is None:
+        images = dataset.load_images()
+    elif images.shape[0] != len(dataset):
+        raise ValueError(f"images holds {images.shape[0]} images but the dataset {len(dataset)}")
     if kind == "omni":
         return OmniDetectionEnv(dataset.camera, images, boxes, valid, crop_mode=preset.crop_mode, **common)
     if kind == "image":
@@ -260,10 +305,52 @@ def make_expert_modules(preset: Preset, env: BoxSearchEnv) -> list[torch.nn.Modu
     guided = p0 > 0 or p1 > 0
     if not guided and preset.expert_margin <= 0:
         return []
-    labeller = GreedyIoUPolicy(env, action_key="expert_action", value_key="expert_value")
+    labeller = make_oracle(preset, env, action_key="expert_action", value_key="expert_value")
     if not guided:
         return [labeller]
     return [labeller, GuidedExploration(p0, p1, preset.guided_frames, iou_threshold=env.iou_threshold, generator=env.rng)]
+
+
+def make_oracle(preset: Preset, env: BoxSearchEnv, **kwargs) -> GreedyIoUPolicy:
+    """The oracle that labels and demonstrates: it triggers at ``preset.expert_trigger_iou``
+    (τ when 0), so its examples refine boxes past τ before triggering."""
+    return GreedyIoUPolicy(env, trigger_iou=preset.expert_trigger_iou or None, **kwargs)
+
+
+def make_start_crops(dataset, preset: Preset, *, kind: str = "omni", device: str | torch.device = "cpu", seed: int = 0,
+                     unwarper=None, images: torch.Tensor | None = None, progress: bool = False) -> TensorDictReplayBuffer | None:
+    """``preset.cls_start_crops`` crops of jittered test starts on ``dataset``'s images, with their
+    ``person_coverage``, in a uniform replay buffer that samples ``preset.cls_start_fraction``
+    of a batch (None when the preset asks for none).
+
+    At test time the classifier scores the large start boxes; the agent's replayed crops
+    hold few of those (one per episode), so part of each classifier batch comes from here.
+    Starts are drawn uniformly (not biased to those holding a person, as training episodes
+    are), so both classes appear as they do at test time.
+    """
+    count = preset.cls_start_crops
+    if count <= 0:
+        return None
+    env = make_env(dataset, preset.replace(train_start="test"), kind=kind, num_envs=min(64, count), device=device,
+                   seed=seed + 7919, unwarper=unwarper, images=images)
+    env.positive_start_prob = 0.0
+    parts, have = [], 0
+    with torch.no_grad(), tqdm(total=count, desc="start crops for the classifier", unit="crop", disable=not progress) as bar:
+        while have < count:
+            td = env.reset().select("pixels", "person_coverage")
+            parts.append(td[: count - have])
+            have += parts[-1].shape[0]
+            bar.update(parts[-1].shape[0])
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(count), batch_size=start_crops_per_batch(preset))
+    buffer.extend(torch.cat(parts).to("cpu"))
+    return buffer
+
+
+def start_crops_per_batch(preset: Preset) -> int:
+    """How many of a classifier batch's ``preset.batch_size`` crops are start crops (at least one)."""
+    if not 0 < preset.cls_start_fraction <= 1:
+        raise ValueError(f"cls_start_fraction must be in (0, 1], got {preset.cls_start_fraction}")
+    return max(1, round(preset.batch_size * preset.cls_start_fraction))
 
 
 def make_dqn_loss(actor: QValueActor, preset: Preset) -> tuple[DQNLoss, HardUpdate]:

@@ -23,7 +23,6 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
 from omnidrl.data import get_dataset
-from omnidrl.envs.oracle import GreedyIoUPolicy
 from omnidrl.evaluation import evaluate, format_paper_table
 from omnidrl.logging import RerunLogger
 from omnidrl.objectives import ClassificationLoss, ExpertMarginLoss
@@ -42,6 +41,10 @@ from omnidrl.training import (
     make_exploration,
     make_expert_modules,
     make_network,
+    make_oracle,
+    make_start_crops,
+    parse_overrides,
+    start_crops_per_batch,
     make_replay_buffer,
     replay_view,
     rng_state,
@@ -73,6 +76,8 @@ def parse_args(argv, network: str, env_kind: str) -> argparse.Namespace:
     p.add_argument("--frames", type=int, default=None, help="override the preset's total frames")
     p.add_argument("--crop-mode", default=None, choices=("enclosing", "rectified"),
                    help="world-box crops: the outline's enclosing rectangle (the paper) or the box's rectified 3D rectangle")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
+                   help="override any preset field (see omnidrl.training.Preset), e.g. --set lr=1e-4; repeatable")
     p.add_argument("--eval-images", type=int, default=0, help="final evaluation on the first N test images (0: all)")
     p.add_argument("--rerun-spawn", action="store_true", help="also open the Rerun viewer")
     p.add_argument("--rerun-connect", default=None, metavar="URL", help="also stream to a running Rerun viewer")
@@ -91,7 +96,11 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
                                            ("pretrain_updates", args.pretrain), ("crop_mode", args.crop_mode)) if v is not None}
     if args.guided is not None:
         overrides["guided"] = (args.guided, min(args.guided, PRESETS[args.preset].guided[1]))
-    preset = get_preset(args.preset, **overrides)
+    try:
+        overrides.update(parse_overrides(args.overrides))
+        preset = get_preset(args.preset, **overrides)
+    except ValueError as exc:
+        sys.exit(f"error: {exc}")
     if args.workers > 1 and (max(preset.guided) > 0 or preset.expert_margin > 0):
         sys.exit("--workers > 1 needs the expert off (--guided 0 --margin 0): the oracle reads the env in this process")
     if args.env_kind == "panorama":
@@ -130,7 +139,10 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
     dqn_loss, target_updater = make_dqn_loss(actor, preset)
     classifier = make_classifier(net) if args.network == "multitask" else None
     cls_loss = ClassificationLoss(classifier) if classifier is not None else None
-    margin_loss = ExpertMarginLoss(actor) if preset.expert_margin > 0 else None
+    margin_loss = ExpertMarginLoss(actor, iou_threshold=env.iou_threshold) if preset.expert_margin > 0 else None
+    # the classifier also learns on the large start boxes it scores at test time
+    start_crops = make_start_crops(train_set, preset, kind=args.env_kind, device=args.device, seed=args.seed,
+                                   unwarper=unwarper, images=env.data_images, progress=show) if cls_loss is not None else None
     optim = torch.optim.Adam(net.parameters(), lr=preset.lr)
     buffer = make_replay_buffer(preset, scratch_dir=run_dir / "replay")
 
@@ -164,6 +176,14 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
             "observation": {"crop_size": preset.crop_size, "extra_dim": getattr(net, "extra_dim", 0)},
         })
 
+    def classifier_batch(batch):
+        """The classifier's batch: the replayed crops, or some of them and start crops (preset.cls_start_fraction)."""
+        if start_crops is None:
+            return batch
+        half = max(batch.shape[0] - start_crops_per_batch(preset), 0)
+        starts = start_crops.sample().select("pixels", "person_coverage").to(batch.device)
+        return torch.cat((batch[:half].select("pixels", "person_coverage"), starts))
+
     def update(batch) -> dict:
         """One Double-DQN step, then (alternately, as in the paper) one classifier step."""
         out = {}
@@ -174,7 +194,7 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
             loss = loss + preset.expert_margin * m["loss_margin"]
             out["margin_loss"], out["expert_agreement"] = m["loss_margin"].item(), m["expert_agreement"].item()
         if cls_loss is not None and preset.cls_mode == "sum":
-            c = cls_loss(batch)
+            c = cls_loss(classifier_batch(batch))
             loss = loss + preset.cls_weight * c["loss_classification"]
             out["classification_loss"], out["cls_accuracy"] = c["loss_classification"].item(), c["accuracy"].item()
         optim.zero_grad()
@@ -183,7 +203,7 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
         optim.step()
         target_updater.step()
         if cls_loss is not None and preset.cls_mode == "alternate":
-            c = cls_loss(batch)
+            c = cls_loss(classifier_batch(batch))
             optim.zero_grad()
             (preset.cls_weight * c["loss_classification"]).backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), preset.grad_clip)
@@ -194,7 +214,7 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
 
     # optional DQfD-style seeding: the oracle's transitions fill the buffer before training
     if preset.demo_frames and not args.resume:
-        oracle = GreedyIoUPolicy(env)
+        oracle = make_oracle(preset, env)
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             demos = env.rollout(preset.demo_frames // env.num_envs + 1, oracle, break_when_any_done=False)
         demos.set("expert_action", demos.get("action"))

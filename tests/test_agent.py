@@ -19,7 +19,7 @@ from torchrl.modules import QValueActor
 from omnidrl.camera import UnifiedCamera, look_down_pose
 from omnidrl.envs import NUM_ACTIONS, OmniDetectionEnv
 from omnidrl.modules import BoltzmannExploration, DQNNet, MultiTaskNet
-from omnidrl.objectives import ClassificationLoss, pedestrian_labels
+from omnidrl.objectives import ClassificationLoss, ExpertMarginLoss, pedestrian_labels
 from omnidrl.training import (
     get_preset,
     load_checkpoint,
@@ -27,6 +27,7 @@ from omnidrl.training import (
     make_classifier,
     make_dqn_loss,
     make_network,
+    make_start_crops,
     replay_view,
     save_checkpoint,
     write_json,
@@ -218,6 +219,57 @@ def test_classification_loss_value(env, batch):
         labels3 = (batch["person_coverage"][:, 0] >= 0.3).long()
         n1 = int(labels3.sum())
         torch.testing.assert_close(out["loss_classification"], hand_cross_entropy(logits, labels3, torch.tensor([16 / (2 * (16 - n1)), 16 / (2 * n1)])))
+
+
+def test_expert_margin_loss_value_and_the_labels_it_leaves_out():
+    """DQfD's J = mean over kept samples of max_a (Q + m [a != a_E]) - Q(a_E), by hand; a label
+    that triggers below tau (no move gains: no example to copy) is left out."""
+    q = torch.tensor([[1.0, 2.0, 0.0, 0, 0, 0, 0, 0, 0.5],
+                      [3.0, 0.0, 0.0, 0, 0, 0, 0, 0, 2.9],
+                      [0.0, 0.0, 0.0, 0, 0, 0, 0, 0, 1.0],
+                      [0.0, 1.0, 0.0, 0, 0, 0, 0, 0, 4.0]])
+    net = TensorDictModule(lambda x: q.clone().requires_grad_(), in_keys=["x"], out_keys=["action_value"])
+    expert = torch.nn.functional.one_hot(torch.tensor([0, 8, 8, 8]), 9)
+    td = TensorDict({"x": torch.zeros(4, 1), "expert_action": expert, "iou": torch.tensor([[0.3], [0.7], [0.0], [0.59]])}, [4])
+    m = 0.8
+    # sample 0: max(1, 2 + .8, .5 + .8) - 1 = 1.8; sample 1: max(3 + .8, 2.9) - 2.9 = 0.9; samples 2 and 3 trigger below 0.6
+    out = ExpertMarginLoss(net, margin=m)(td)
+    assert out["loss_margin"].item() == pytest.approx((1.8 + 0.9) / 2)
+    assert out["expert_kept"].item() == pytest.approx(0.5)
+    assert out["expert_agreement"].item() == pytest.approx(0.0)  # neither kept sample's greedy action is the expert's
+    every = ExpertMarginLoss(net, margin=m, iou_threshold=None)(td)
+    # sample 2: max(0 + .8, 1) - 1 = 0; sample 3: max(1.8, 4) - 4 = 0 (both agree)
+    assert every["loss_margin"].item() == pytest.approx((1.8 + 0.9 + 0 + 0) / 4)
+    assert every["expert_agreement"].item() == pytest.approx(0.5)
+    with pytest.raises(KeyError, match="iou"):
+        ExpertMarginLoss(net)(td.exclude("iou"))
+    with pytest.raises(ValueError, match="iou_threshold"):
+        ExpertMarginLoss(net, iou_threshold=0.0)
+
+
+def test_start_crops_are_the_envs_start_observations(tmp_path, write_tiny_dataset):
+    """make_start_crops: the requested number of crops of jittered test starts, each with the
+    coverage the env reports; both classes appear, and none when the preset asks for none."""
+    from omnidrl.data import get_dataset
+
+    ds = get_dataset(str(write_tiny_dataset(tmp_path / "tiny")), progress=False).split("train")
+    p = preset(crop_size=36, cls_start_crops=90, batch_size=8)
+    buf = make_start_crops(ds, p, seed=1)
+    assert len(buf) == 90
+    data = buf[:]
+    assert data["pixels"].shape == (90, 3, 36, 36) and data["pixels"].dtype == torch.uint8
+    cov = data["person_coverage"][:, 0]
+    assert ((cov >= 0) & (cov <= 1 + 1e-5)).all()
+    labels = pedestrian_labels(data["person_coverage"])
+    assert 0 < labels.float().mean() < 1
+    assert buf.sample().shape == (4,)  # half a batch (cls_start_fraction): the other half comes from the replay buffer
+    assert make_start_crops(ds, p.replace(cls_start_crops=8, cls_start_fraction=0.75)).sample().shape == (6,)
+    with pytest.raises(ValueError, match="cls_start_fraction"):
+        make_start_crops(ds, p.replace(cls_start_fraction=0.0))
+    # a crop showing a person (painted red on grey) is redder than one that shows none
+    red = data["pixels"][:, 0].float().mean((1, 2)) - data["pixels"][:, 1].float().mean((1, 2))
+    assert red[cov >= 0.5].mean() > red[cov == 0].mean() + 10
+    assert make_start_crops(ds, preset(cls_start_crops=0)) is None
 
 
 def test_pedestrian_labels_threshold():

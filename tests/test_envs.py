@@ -16,7 +16,7 @@ from omnidrl.camera import UnifiedCamera, look_down_pose
 from omnidrl.envs import NUM_ACTIONS, TRIGGER, OmniDetectionEnv
 from omnidrl.envs.image_box import ImageBoxEnv
 from omnidrl.envs.oracle import GreedyIoUPolicy
-from omnidrl.geometry import box_image_bounds, box_iou, box_mask
+from omnidrl.geometry import box_image_bounds, box_iou, box_mask, box_overlap
 
 F64 = torch.float64
 SIZE = 160
@@ -594,3 +594,46 @@ def test_panorama_ground_truth_across_the_seam(cam):
     images, gt, valid = dataset(cam, [(seam,), (away,)])
     env = ImageBoxEnv.panorama(Unwarper(cam, 256, 64), images, gt, valid, mask_scale=1, num_envs=1, crop_size=24)
     assert env.gt_area[0, 0].item() == pytest.approx(env.gt_area[1, 0].item(), rel=0.1)
+
+
+def test_greedy_oracle_trigger_iou_refines_past_tau(cam):
+    """From a box at IoU >= tau with a move that still gains, the default oracle triggers;
+    with trigger_iou 0.9 it takes that move, and it triggers where no move gains."""
+    start = (PERSON[0], PERSON[1], 0.0, PERSON[3] * 1.25, PERSON[4])
+    env = start_env(cam, start)
+    td = env.reset()
+    first = float(td["iou"])
+    gains = [iou(cam, moved(start, a), PERSON) for a in range(8)]
+    assert first >= 0.6 and max(gains) > first  # a correct box that a move still improves
+    assert GreedyIoUPolicy(env)(td.clone())["action"].argmax(-1).item() == 8
+    climbing = GreedyIoUPolicy(env, trigger_iou=0.9)
+    assert climbing(td.clone())["action"].argmax(-1).item() == max(range(8), key=lambda a: gains[a])
+    # climbing ends in a trigger at a local maximum of the IoU, above where it started
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        roll = env.rollout(40, climbing, break_when_any_done=True)
+    assert roll["action"][0, -1].argmax().item() == 8 and roll["next", "reward"][0, -1].item() == 10.0
+    end = tuple(roll["next", "box"][0, -1].double().tolist())
+    assert iou(cam, end, PERSON) > first + 0.05
+    assert all(iou(cam, moved(end, a), PERSON) <= iou(cam, end, PERSON) + 1e-3 for a in range(8)) or iou(cam, end, PERSON) >= 0.9
+    with pytest.raises(ValueError, match="trigger_iou"):
+        GreedyIoUPolicy(env, trigger_iou=1.5)
+
+
+def test_training_starts_prefer_starts_holding_a_person(cam):
+    """positive_start_prob 1: every training episode begins at a jittered copy of a test start
+    that holds part of the person (judged on the unjittered start), as ``start_holds`` says."""
+    people = [(PERSON,), ((1.6, -2.2, 0.0, 0.6, 1.6),)]
+    images, gt, valid = dataset(cam, people)
+    env = OmniDetectionEnv(cam, images, gt, valid, num_envs=32, crop_size=24, train_start="test", positive_start_prob=1.0, seed=3)
+    starts = env.test_starts().double()
+    coverage = torch.tensor([[box_overlap(cam, starts[k], torch.tensor(p[0], dtype=F64))[0].item()
+                              / box_overlap(cam, torch.tensor(p[0], dtype=F64), torch.tensor(p[0], dtype=F64))[0].item()
+                              for k in range(starts.shape[0])] for p in people])
+    holds = coverage >= env.positive_start_coverage
+    assert torch.equal(env.start_holds(), holds) and holds.any(1).all() and not holds.all(1).any()
+    for _ in range(3):
+        td = env.reset()
+        assert holds[td["image_index"], td["start_index"]].all()
+        # the jitter keeps the start within half a sector of its test start's azimuth
+        d = td["box"][:, 1].double() - starts[td["start_index"], 1]
+        assert (torch.atan2(torch.sin(d), torch.cos(d)).abs() <= torch.pi / starts.shape[0] + 1e-5).all()

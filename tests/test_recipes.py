@@ -21,6 +21,8 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 RECIPES = REPO / "recipes"
 METRIC_KEYS = {"avg_steps", "avg_iou", "correct_pct", "rmse_rho", "rmse_beta", "std_rho", "std_beta", "train_steps", "detections_per_s"}
+# preset overrides of the multitask run: the classifier's start crops, and the labelling oracle's trigger level
+OVERRIDES = ("--set", "cls_start_crops=12", "--set", "expert_trigger_iou=0.75")
 TIMEOUT = 900  # seconds per subprocess; a smoke run takes a few seconds, far more on a loaded machine
 
 
@@ -73,7 +75,7 @@ def runs(tmp_path_factory, write_tiny_dataset):
     r.base, r.data = base, data
     smoke = ("--preset", "smoke", "--data", data, "--no-progress")
     # the multitask run doubles as the first half of the resume test: the critical path, at full priority
-    r.start("multitask", "multitask_ddqn.py", *smoke, "--frames", 48, "--out", base / "multitask")
+    r.start("multitask", "multitask_ddqn.py", *smoke, "--frames", 48, "--out", base / "multitask", *OVERRIDES)
     r.start("ddqn", "ddqn.py", *smoke, "--frames", 16, "--out", base / "ddqn", background=True)
     r.start("caicedo", "caicedo.py", *smoke, "--frames", 16, "--out", base / "caicedo", background=True)
     r.start("caicedo_unwarp", "caicedo.py", *smoke, "--frames", 16, "--unwarp", "--out", base / "caicedo_unwarp", background=True)
@@ -82,6 +84,7 @@ def runs(tmp_path_factory, write_tiny_dataset):
     garbage.parent.mkdir()
     garbage.write_bytes(b"this is not a checkpoint")
     r.start("bad_checkpoint", "evaluate.py", "--checkpoint", garbage, "--out", base / "garbage", background=True)
+    r.start("bad_set", "multitask_ddqn.py", *smoke, "--set", "lr=fast", "--out", base / "bad_set", background=True)
     yield r
     r.stop()
 
@@ -116,7 +119,7 @@ def start_dependents(runs) -> None:
     (runs.base / "frozen").mkdir()
     shutil.copy(out / "checkpoint.pt", runs.base / "frozen" / "checkpoint.pt")
     runs.start("evaluate", "evaluate.py", "--checkpoint", runs.base / "frozen" / "checkpoint.pt", "--no-record", background=True)
-    runs.start("resume", "multitask_ddqn.py", "--preset", "smoke", "--data", runs.data, "--frames", 96, "--out", out, "--resume")
+    runs.start("resume", "multitask_ddqn.py", "--preset", "smoke", "--data", runs.data, "--frames", 96, "--out", out, "--resume", *OVERRIDES)
 
 
 def test_multitask_smoke(runs):
@@ -124,6 +127,15 @@ def test_multitask_smoke(runs):
     state = runs.first_state
     assert state["config"]["network"] == "multitask" and state["updates"] > 0
     assert any(k.startswith("cls_") for k in state["network"])  # the classification branch is trained too
+    # --set reached the preset, and the checkpoint records it
+    assert state["config"]["preset"]["cls_start_crops"] == 12 and state["config"]["preset"]["expert_trigger_iou"] == 0.75
+
+
+def test_bad_preset_override_is_one_clear_error(runs):
+    res = runs.result("bad_set")
+    assert res.returncode != 0 and "Traceback" not in res.stderr
+    assert "error: --set 'lr=fast': lr takes a float" in res.stderr
+    assert not (runs.base / "bad_set").exists()  # refused before anything was written
 
 
 def test_multitask_resume(runs):

@@ -83,7 +83,8 @@ class BoxSearchEnv(EnvBase):
             ``"mixed"`` (a quarter random boxes, the rest jittered test starts).
         positive_start_prob: the chance that a jittered test start is drawn among those
             holding at least ``positive_start_coverage`` of a person's region (when the
-            image has any), as the classifier's choice does at test time; otherwise any.
+            image has any, judged on the unjittered start), as the classifier's choice does at
+            test time; otherwise any.
         history_length: L, the number of past actions in ``action_history`` (0: none).
         box_features: whether to add ``box_features`` to the observation.
         step_fraction: α, the size of a move relative to the box (0.2).
@@ -156,6 +157,7 @@ class BoxSearchEnv(EnvBase):
         self._eval_counter = 0
         self._eval_pairs: Tensor | None = None
         self._start_target: tuple[Tensor, Tensor, Tensor] | None = None
+        self._start_holds: tuple[float, Tensor] | None = None
         n, p = num_envs, gt_boxes.shape[1]
         h, w = images.shape[-2:]
         dev = self.device
@@ -166,9 +168,23 @@ class BoxSearchEnv(EnvBase):
         self.step_count = torch.zeros(n, 1, dtype=torch.long, device=dev)
         self.history = torch.zeros(n, max(history_length, 1), NUM_ACTIONS, device=dev)
         self.found = torch.zeros(n, p, dtype=torch.bool, device=dev)
-        self.images = torch.zeros(n, 3, h, w, dtype=torch.uint8, device=dev)
+        self._images = torch.zeros(n, 3, h, w, dtype=torch.uint8, device=dev)
+        self._images_stale = torch.zeros(n, dtype=torch.bool)  # slots whose uint8 copy lags images_float
         self.images_float = torch.zeros(n, 3, h, w, dtype=torch.float32, device=dev)
         self._make_specs()
+
+    @property
+    def images(self) -> Tensor:
+        """(N, 3, H, W) uint8: the image each slot holds, inhibited regions blacked out.
+
+        A view for loggers and tests; the crops read ``images_float``. Slots reset since the
+        last access are copied in on access, so resets pay for one image copy, not two.
+        """
+        if self._images_stale.any():
+            for slot in self._images_stale.nonzero().flatten().tolist():
+                self._images[slot].copy_(self.data_images[self.image_index[slot]])
+            self._images_stale.zero_()
+        return self._images
 
     # ------------------------------------------------------------------ subclass hooks
     @property
@@ -187,10 +203,29 @@ class BoxSearchEnv(EnvBase):
         """Boxes (..., D) after move ``action`` (...) (the trigger leaves them unchanged), kept valid."""
         raise NotImplementedError
 
-    def pairwise_overlap(self, box: Tensor, slots: Tensor) -> tuple[Tensor, Tensor]:
-        """IoU and person coverage (len(slots), ..., P) of boxes (len(slots), ..., D) with every
-        person of those slots' images; coverage is the fraction of the person's region inside the box."""
+    def image_overlap(self, box: Tensor, image_idx: Tensor) -> tuple[Tensor, Tensor]:
+        """IoU and person coverage (n, ..., P) of boxes (n, ..., D) with every person of the
+        dataset images ``image_idx`` (n,); coverage is the fraction of the person's region inside the box."""
         raise NotImplementedError
+
+    def pairwise_overlap(self, box: Tensor, slots: Tensor) -> tuple[Tensor, Tensor]:
+        """:meth:`image_overlap` with the images the ``slots`` (n,) hold."""
+        return self.image_overlap(box, self.image_index[slots])
+
+    def start_holds(self) -> Tensor:
+        """(M, K) bool: whether test start k holds at least ``positive_start_coverage`` of some
+        person of dataset image m. Computed once (per coverage level) for every image."""
+        key = self.positive_start_coverage
+        if self._start_holds is None or self._start_holds[0] != key:
+            starts = self.test_starts().to(self.device)
+            parts = []
+            for first in range(0, self.data_images.shape[0], 256):
+                idx = torch.arange(first, min(first + 256, self.data_images.shape[0]), device=self.device)
+                _, coverage = self.image_overlap(starts.expand(idx.numel(), *starts.shape), idx)  # (b, K, P)
+                usable = self.data_valid[idx][:, None, :]
+                parts.append(torch.where(usable, coverage, torch.zeros_like(coverage)).amax(-1) >= key)
+            self._start_holds = (key, torch.cat(parts))
+        return self._start_holds[1]
 
     def pairwise_iou(self, box: Tensor, slots: Tensor) -> Tensor:
         """IoU (len(slots), ..., P) of boxes (len(slots), ..., D) with every person of those slots' images."""
@@ -276,29 +311,24 @@ class BoxSearchEnv(EnvBase):
         if self.mode == "eval":
             return starts[self.start_index[slots]], None
         k = starts.shape[0]
-        # a jittered copy of every test start; most training episodes begin at one that holds
-        # part of a person (as the classifier's choice does at test time), the rest anywhere.
-        # Candidate K (the last) is a random box; one overlap computation serves the choice
-        # and the chosen box's target.
-        candidates = self.jitter(starts.repeat(n, 1)).reshape(n, k, -1)
-        if self.train_start != "test":
-            candidates = torch.cat((candidates, self.random_boxes(n).to(self.device)[:, None]), 1)
-        iou, coverage = self.pairwise_overlap(candidates, slots)  # (n, K [+ 1], P)
-        usable = self.data_valid[self.image_index[slots]][:, None, :]
-        holds = (torch.where(usable, coverage[:, :k], torch.zeros_like(coverage[:, :k])).amax(-1) >= self.positive_start_coverage)
+        # most training episodes begin at a jittered test start that holds part of a person (as the
+        # classifier's choice does at test time), the rest at any test start or (train_start "mixed": a
+        # quarter; "random": all) at a random box. Whether a start holds someone is read off its
+        # unjittered box (cached per image), so only the chosen box's overlap is computed here.
+        holds = self.start_holds()[self.image_index[slots]]  # (n, K)
         weights = torch.where(holds.any(-1, keepdim=True), holds.to(torch.float32), torch.ones_like(holds, dtype=torch.float32))
         positive = torch.multinomial(weights.cpu(), 1, generator=self.rng).squeeze(-1)
         anywhere = torch.randint(0, k, (n,), generator=self.rng)
         pick_positive = torch.rand(n, generator=self.rng) < self.positive_start_prob
         choice = torch.where(pick_positive, positive, anywhere).to(self.device)
         self.start_index[slots] = choice
+        box = self.jitter(starts[choice])
         if self.train_start == "random":
-            choice = torch.full_like(choice, k)
+            box = self.random_boxes(n).to(self.device)
         elif self.train_start == "mixed":
             pick = (torch.rand(n, generator=self.rng) < 0.25).to(self.device)
-            choice = torch.where(pick, torch.full_like(choice, k), choice)
-        rows = torch.arange(n, device=self.device)
-        return candidates[rows, choice], self._target_from(iou[rows, choice], coverage[rows, choice], slots)
+            box = torch.where(pick[:, None], self.random_boxes(n).to(self.device), box)
+        return box, self._target_from(*self.pairwise_overlap(box, slots), slots)
 
     def jitter(self, box: Tensor) -> Tensor:
         """Randomly perturbed copies of start boxes (n, D) (for training)."""
@@ -337,11 +367,10 @@ class BoxSearchEnv(EnvBase):
             self._current_iou = iou
             self._last_obs = TensorDict(out, batch_size=self.batch_size, device=self.device)
         else:
-            self._current_iou = self._current_iou.clone()
+            self._current_iou = self._current_iou.clone()  # the step's old IoU may still be referenced
             self._current_iou[slots] = iou
-            obs = self._last_obs.clone()
-            obs[slots] = TensorDict(out, batch_size=[slots.numel()], device=self.device)
-            self._last_obs = obs
+            # in place: only clones of the last observation ever leave the env
+            self._last_obs[slots] = TensorDict(out, batch_size=[slots.numel()], device=self.device)
         return self._last_obs.clone()
 
     def _load_slots(self, slots: Tensor) -> None:
@@ -356,8 +385,8 @@ class BoxSearchEnv(EnvBase):
             self.start_index[slots] = pairs[c, 1].to(self.device)
         self.image_index[slots] = idx
         for slot, i in zip(slots.tolist(), idx.tolist()):  # in place: far cheaper than advanced indexing
-            self.images[slot].copy_(self.data_images[i])
             self.images_float[slot].copy_(self.data_images[i])
+        self._images_stale[slots.cpu()] = True
         self.found[slots] = False
         self.step_count[slots] = 0
         self.history[slots] = 0

@@ -200,8 +200,7 @@ class ImageBoxEnv(BoxSearchEnv):
         vals = F.grid_sample(integral.reshape(n * p, 1, hc + 1, wc + 1), grid.reshape(n * p, 1, -1, 2), align_corners=True)
         return vals.reshape(n, p, -1).reshape(n, p, *u.shape[1:-1]).movedim(1, -1) * s * s
 
-    def pairwise_overlap(self, box: Tensor, slots: Tensor) -> tuple[Tensor, Tensor]:
-        image_idx = self.image_index[slots]
+    def image_overlap(self, box: Tensor, image_idx: Tensor) -> tuple[Tensor, Tensor]:
         p = self.integral.shape[1]
         x, y, w, h = (t[..., None].expand(*t.shape, p) for t in box.unbind(-1))
         u0, u1, v0, v1 = x - w / 2, x + w / 2, y - h / 2, y + h / 2
@@ -227,8 +226,9 @@ class ImageBoxEnv(BoxSearchEnv):
         return torch.stack((2 * box[..., 0] / W - 1, 2 * box[..., 1] / H - 1, 2 * box[..., 2] / W - 1, 2 * box[..., 3] / H - 1), -1)
 
     def inhibit(self, slots: Tensor, box: Tensor) -> None:
+        images = self.images  # brought up to date before blacking out
         for slot, (x, y, w, h) in zip(slots.tolist(), box.tolist()):
             u0, u1 = max(int(x - w / 2), 0), int(math.ceil(x + w / 2))
             v0, v1 = max(int(y - h / 2), 0), int(math.ceil(y + h / 2))
-            self.images[slot, :, v0:v1, u0:u1] = 0
+            images[slot, :, v0:v1, u0:u1] = 0
             self.images_float[slot, :, v0:v1, u0:u1] = 0.0

@@ -206,8 +206,8 @@ class OmniDetectionEnv(BoxSearchEnv):
         ok = self.valid_boxes(new) & (kind < 4)
         return torch.where(ok[..., None], new, box)
 
-    def pairwise_overlap(self, box: Tensor, slots: Tensor) -> tuple[Tensor, Tensor]:
-        gt = self.data_boxes[self.image_index[slots]]  # (n, P, 5)
+    def image_overlap(self, box: Tensor, image_idx: Tensor) -> tuple[Tensor, Tensor]:
+        gt = self.data_boxes[image_idx]  # (n, P, 5)
         extra = box.ndim - 2
         gt = gt.reshape(gt.shape[0], *([1] * extra), *gt.shape[1:])
         inter, area_box, area_gt = box_overlap(self.camera, box.unsqueeze(-2), gt)
@@ -250,7 +250,8 @@ class OmniDetectionEnv(BoxSearchEnv):
         )
 
     def inhibit(self, slots: Tensor, box: Tensor) -> None:
+        images = self.images  # brought up to date before blacking out
         mask = box_mask(self.camera, box)  # (n, H, W)
         for slot, m in zip(slots.tolist(), mask):
-            self.images[slot][:, m] = 0
+            images[slot][:, m] = 0
             self.images_float[slot][:, m] = 0.0

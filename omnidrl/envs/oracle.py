@@ -12,7 +12,8 @@ __all__ = ["GreedyIoUPolicy"]
 
 
 class GreedyIoUPolicy(TensorDictModuleBase):
-    """Take the move with the largest IoU gain; trigger once IoU ≥ τ or when no move gains.
+    """Take the move with the largest IoU gain; trigger once IoU ≥ ``trigger_iou`` (τ by
+    default) or when no move gains.
 
     When no single move gains, it looks two moves ahead and takes the first move of the
     best pair if that pair gains (a box can need a move that only pays after another,
@@ -26,16 +27,23 @@ class GreedyIoUPolicy(TensorDictModuleBase):
     Args:
         env: the environment whose ground truth the oracle sees.
         min_gain: a move must raise the IoU by more than this to be taken.
+        trigger_iou: the IoU at which it triggers without climbing further (default: the
+            env's τ). A higher value makes it refine a correct box before triggering, which
+            gives demonstrations some margin above τ; it still triggers wherever no move
+            gains, so a box whose best reachable IoU lies between τ and this is kept.
         action_key, value_key: where to write the action and the values; training uses
             ``("expert_action", "expert_value")`` to label transitions without acting.
     """
 
-    def __init__(self, env: BoxSearchEnv, min_gain: float = 1e-4, action_key: str = "action", value_key: str = "action_value") -> None:
+    def __init__(self, env: BoxSearchEnv, min_gain: float = 1e-4, trigger_iou: float | None = None, action_key: str = "action", value_key: str = "action_value") -> None:
         super().__init__()
         if not isinstance(env, BoxSearchEnv):
             raise TypeError(f"env must be a BoxSearchEnv, got {type(env).__name__}")
         self.env = env
         self.min_gain = min_gain
+        self.trigger_iou = env.iou_threshold if trigger_iou is None else float(trigger_iou)
+        if not 0 < self.trigger_iou <= 1:
+            raise ValueError(f"trigger_iou must be in (0, 1], got {trigger_iou}")
         self.action_key, self.value_key = action_key, value_key
         self.in_keys = ["box", "iou"]
         self.out_keys = [action_key, value_key]
@@ -60,7 +68,7 @@ class GreedyIoUPolicy(TensorDictModuleBase):
         stuck = (best_gain <= current + self.min_gain) & (current < env.iou_threshold) & (current > 0)
         if stuck.any():
             best, best_gain = self._look_ahead(candidates, slots, stuck, best, best_gain, usable)
-        trigger = (current >= env.iou_threshold) | (best_gain <= current + self.min_gain)
+        trigger = (current >= self.trigger_iou) | (best_gain <= current + self.min_gain)
         action = torch.where(trigger, torch.full_like(best, TRIGGER), best)
         tensordict.set(self.action_key, torch.nn.functional.one_hot(action, NUM_ACTIONS).to(torch.long))
         tensordict.set(self.value_key, torch.cat((gains, current[:, None]), dim=-1).to(torch.float32))
