@@ -180,9 +180,9 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
         """The classifier's batch: the replayed crops, or some of them and start crops (preset.cls_start_fraction)."""
         if start_crops is None:
             return batch
-        half = max(batch.shape[0] - start_crops_per_batch(preset), 0)
+        replayed = max(batch.shape[0] - start_crops_per_batch(preset), 0)
         starts = start_crops.sample().select("pixels", "person_coverage").to(batch.device)
-        return torch.cat((batch[:half].select("pixels", "person_coverage"), starts))
+        return torch.cat((batch[:replayed].select("pixels", "person_coverage"), starts))
 
     def update(batch) -> dict:
         """One Double-DQN step, then (alternately, as in the paper) one classifier step."""
