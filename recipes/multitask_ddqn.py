@@ -176,11 +176,12 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
             "observation": {"crop_size": preset.crop_size, "extra_dim": getattr(net, "extra_dim", 0)},
         })
 
+    replayed = max(preset.batch_size - start_crops_per_batch(preset), 0) if start_crops is not None else preset.batch_size
+
     def classifier_batch(batch):
         """The classifier's batch: the replayed crops, or some of them and start crops (preset.cls_start_fraction)."""
         if start_crops is None:
             return batch
-        replayed = max(batch.shape[0] - start_crops_per_batch(preset), 0)
         starts = start_crops.sample().select("pixels", "person_coverage").to(batch.device)
         return torch.cat((batch[:replayed].select("pixels", "person_coverage"), starts))
 
