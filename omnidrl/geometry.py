@@ -41,6 +41,8 @@ __all__ = [
     "box_mask",
     "box_iou",
     "box_area",
+    "box_outline_area",
+    "box_overlap",
     "box_iou_cells",
 ]
 
@@ -215,6 +217,13 @@ def _surface_cells(camera: UnifiedCamera, box: Tensor, cells: int) -> tuple[Tens
     return centres.flatten(-3, -2), area.flatten(-2)
 
 
+def box_outline_area(camera: UnifiedCamera, box: Tensor, samples_per_edge: int = 12) -> Tensor:
+    """Pixel area ``(...)`` of the projected region of boxes ``(..., 5)``, from its outline
+    (each edge sampled ``samples_per_edge`` times; parts beyond the image border count):
+    the areas :func:`box_overlap` uses."""
+    return _shoelace(box_outline(camera, box, samples_per_edge + 1)).abs()
+
+
 def box_area(camera: UnifiedCamera, box: Tensor, cells: int = 24) -> Tensor:
     """Pixel area ``(...)`` of the projected region of boxes ``(..., 5)`` (inside the image)."""
     check_boxes(box)
@@ -235,10 +244,12 @@ def _inside_convex(points: Tensor, poly: Tensor, eps: float) -> Tensor:
 def _convex_intersection(qa: Tensor, qb: Tensor) -> tuple[Tensor, Tensor]:
     """The intersection of two counter-clockwise convex quadrilaterals ``(..., 4, 2)``.
 
-    Returns its vertices ``(..., 24, 2)`` in counter-clockwise order, padded by repeating
+    Returns its vertices ``(..., V, 2)`` in counter-clockwise order, padded by repeating
     the last vertex (zero-length edges), and whether it is non-empty ``(...)``. The
     vertices are the candidates of the classic construction: corners of each polygon
-    inside the other and the crossings of their edges.
+    inside the other and the crossings of their edges, with repeats (a corner on the
+    other polygon's edge is found as both) merged. Two convex quadrilaterals meet in at
+    most 8 vertices, so V is 8 (24, every candidate, only if rounding left more).
     """
     scale = (qa.abs().amax((-1, -2)) + qb.abs().amax((-1, -2)))[..., None]
     eps = (1e-9 * scale * scale)[..., None]
@@ -264,6 +275,22 @@ def _convex_intersection(qa: Tensor, qb: Tensor) -> tuple[Tensor, Tensor]:
     angle = torch.where(valid, angle, torch.full_like(angle, 10.0))  # invalid ones sort last
     order = angle.argsort(dim=-1)
     points = torch.gather(points, -2, order[..., None].expand_as(points))
+    valid = torch.gather(valid, -1, order)
+    angle = torch.gather(angle, -1, order)
+    # merge repeats: in angular order they are neighbours (or the first and the last valid vertex)
+    tol = 1e-7 * scale  # (..., 1)
+    repeat = valid & valid.roll(1, dims=-1) & ((points - points.roll(1, dims=-2)).abs().amax(-1) <= tol)
+    repeat[..., 0] = False
+    last_idx = (count - 1).clamp_min(0)  # (..., 1)
+    last_pt = torch.gather(points, -2, last_idx[..., None].expand(*points.shape[:-2], 1, 2))  # (..., 1, 2)
+    wraps = (count > 1) & ((last_pt[..., 0, :] - points[..., 0, :]).abs().amax(-1, keepdim=True) <= tol)  # (..., 1)
+    repeat = repeat | (wraps & (torch.arange(points.shape[-2], device=points.device) == last_idx))
+    valid = valid & ~repeat
+    count = valid.sum(-1, keepdim=True)
+    order = torch.where(valid, angle, torch.full_like(angle, 10.0)).argsort(dim=-1)
+    keep = 8 if int(count.max()) <= 8 else points.shape[-2]
+    order = order[..., :keep]
+    points = torch.gather(points, -2, order[..., None].expand(*order.shape, 2))
     valid = torch.gather(valid, -1, order)
     last = torch.gather(points, -2, (count - 1).clamp_min(0)[..., None].expand(*points.shape[:-2], 1, 2))
     points = torch.where(valid[..., None], points, last)
@@ -294,7 +321,8 @@ def box_iou(camera: UnifiedCamera, box_a: Tensor, box_b: Tensor, samples_per_edg
     return inter / (area_a + area_b - inter).clamp_min(1e-12)
 
 
-def box_overlap(camera: UnifiedCamera, box_a: Tensor, box_b: Tensor, samples_per_edge: int = 12) -> tuple[Tensor, Tensor, Tensor]:
+def box_overlap(camera: UnifiedCamera, box_a: Tensor, box_b: Tensor, samples_per_edge: int = 12,
+                area_b: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """Pixel areas ``(...)`` of the intersection and of each of two boxes' projected regions.
 
     Areas are measured in pixels, in the image plane (parts beyond the image border
@@ -305,10 +333,17 @@ def box_overlap(camera: UnifiedCamera, box_a: Tensor, box_b: Tensor, samples_per
     their projected boundaries, each polygon edge sampled ``samples_per_edge`` times (the
     edges are conic arcs in the image). Pairs that cannot be mapped onto one plane (more
     than 180° apart around the viewpoint) fall back to :func:`box_iou_cells`.
-    Boxes broadcast against each other.
+    Boxes broadcast against each other. ``area_b``: box_b's areas if already known (e.g.
+    the ground truth's, computed once), broadcastable to box_b's shape.
     """
     check_boxes(box_a, "box_a")
     check_boxes(box_b, "box_b")
+    shape = torch.broadcast_shapes(box_a.shape, box_b.shape)[:-1]
+    # each box's own area once, before broadcasting (one box against P people: P times fewer)
+    area_a = box_outline_area(camera, box_a, samples_per_edge).expand(shape)
+    if area_b is None:
+        area_b = box_outline_area(camera, box_b, samples_per_edge)
+    area_b = area_b.expand(shape)
     box_a, box_b = torch.broadcast_tensors(box_a, box_b)
     origin = camera.center.to(box_a.dtype)
     ca, cb = box_corners(box_a), box_corners(box_b)  # (..., 4, 3)
@@ -339,8 +374,6 @@ def box_overlap(camera: UnifiedCamera, box_a: Tensor, box_b: Tensor, samples_per
     qa = torch.where(mappable[..., None, None], qa, torch.eye(4, 2, dtype=qa.dtype, device=qa.device))
     qb = torch.where(mappable[..., None, None], qb, torch.eye(4, 2, dtype=qb.dtype, device=qb.device))
     poly, nonempty = _convex_intersection(qa, qb)
-    area_a = _shoelace(box_outline(camera, box_a, samples_per_edge + 1)).abs()
-    area_b = _shoelace(box_outline(camera, box_b, samples_per_edge + 1)).abs()
     inter = _plane_polygon_area(camera, origin, m, e1, poly, samples_per_edge)
     inter = torch.where(nonempty & mappable, torch.minimum(inter, torch.minimum(area_a, area_b)), torch.zeros_like(inter))
     if not bool(mappable.all()):
@@ -351,7 +384,7 @@ def box_overlap(camera: UnifiedCamera, box_a: Tensor, box_b: Tensor, samples_per
             aa, ab = area_a[fallback], area_b[fallback]
             inter = inter.clone()
             inter[fallback] = iou * (aa + ab) / (1 + iou)
-    return inter, area_a, area_b
+    return inter, area_a.contiguous(), area_b.contiguous()
 
 
 def _azimuths_overlap(ca: Tensor, cb: Tensor, origin: Tensor) -> Tensor:

@@ -8,7 +8,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torchrl.objectives import LossModule
 
-__all__ = ["ClassificationLoss", "ExpertMarginLoss", "pedestrian_labels"]
+__all__ = ["ClassificationLoss", "ExpertMarginLoss", "dqn_loss_with_values", "pedestrian_labels"]
 
 
 def pedestrian_labels(person_coverage: torch.Tensor, threshold: float = 0.5) -> torch.Tensor:
@@ -80,9 +80,11 @@ class ExpertMarginLoss(LossModule):
             None keeps every label.
         iou_key: the current IoU entry (..., 1).
 
-    ``forward(batch)`` returns ``loss_margin`` and ``expert_agreement`` (the fraction of
-    the kept samples whose greedy action is the expert's) and ``expert_kept`` (the
-    fraction of samples kept); the input is not modified.
+    ``forward(batch, action_value=None)`` returns ``loss_margin`` and ``expert_agreement``
+    (the fraction of the kept samples whose greedy action is the expert's) and
+    ``expert_kept`` (the fraction of samples kept); the input is not modified. Pass
+    ``action_value`` (..., A), the value network's output on the batch (e.g. from
+    :func:`dqn_loss_with_values`), to skip its forward pass here.
     """
 
     def __init__(self, value_network: TensorDictModule, margin: float = 0.8, expert_key: str = "expert_action",
@@ -97,11 +99,16 @@ class ExpertMarginLoss(LossModule):
         self.expert_key = expert_key
         self.iou_threshold, self.iou_key = iou_threshold, iou_key
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+    def forward(self, tensordict: TensorDictBase, action_value: torch.Tensor | None = None) -> TensorDict:
         if self.expert_key not in tensordict.keys():
             raise KeyError(f"ExpertMarginLoss needs '{self.expert_key}' in the batch (collect with an expert labeller)")
-        q = self.value_network(tensordict.select(*self.value_network.in_keys).copy()).get("action_value")
         expert = tensordict.get(self.expert_key).to(torch.float32)
+        if action_value is None:
+            q = self.value_network(tensordict.select(*self.value_network.in_keys).copy()).get("action_value")
+        elif action_value.shape != expert.shape:
+            raise ValueError(f"action_value must have the expert actions' shape {tuple(expert.shape)}, got {tuple(action_value.shape)}")
+        else:
+            q = action_value
         keep = torch.ones(q.shape[:-1], dtype=torch.bool, device=q.device)
         if self.iou_threshold is not None:
             if self.iou_key not in tensordict.keys():
@@ -115,3 +122,29 @@ class ExpertMarginLoss(LossModule):
         with torch.no_grad():
             agree = ((q.argmax(-1) == expert.argmax(-1)).to(q.dtype) * weight).sum() / weight.sum().clamp_min(1.0)
         return TensorDict({"loss_margin": loss, "expert_agreement": agree, "expert_kept": weight.mean().detach()}, batch_size=[])
+
+
+def dqn_loss_with_values(loss_module: LossModule, tensordict: TensorDictBase) -> tuple[TensorDictBase, torch.Tensor]:
+    """``loss_module(tensordict)`` (TorchRL's :class:`~torchrl.objectives.DQNLoss`), and the
+    online network's ``action_value`` on the batch's observations, with its graph.
+
+    Those are the values the TD loss differentiates; an extra loss on them (the expert
+    margin) then needs neither a second forward pass nor a second backward pass through the
+    network. They are read by a forward hook on the value network: the loss's first call
+    of it is the online network on the current observations (then the next observations,
+    online and target, without gradients).
+    """
+    seen: list[torch.Tensor] = []
+
+    def keep(module, args, output):
+        if not seen:
+            seen.append(output.get("action_value"))
+
+    handle = loss_module.value_network.register_forward_hook(keep)
+    try:
+        out = loss_module(tensordict)
+    finally:
+        handle.remove()
+    if not seen:
+        raise RuntimeError(f"{type(loss_module).__name__} did not call its value network")
+    return out, seen[0]

@@ -40,6 +40,7 @@ __all__ = [
     "parse_overrides",
     "make_env",
     "make_network",
+    "make_optimizer",
     "make_actor",
     "make_classifier",
     "make_exploration",
@@ -47,6 +48,7 @@ __all__ = [
     "make_oracle",
     "make_start_crops",
     "start_crops_per_batch",
+    "FlipHalf",
     "make_dqn_loss",
     "make_replay_buffer",
     "REPLAY_KEYS",
@@ -89,6 +91,7 @@ class Preset:
     max_steps: int = 100
     train_start: str = "mixed"
     crop_mode: str = "enclosing"
+    crop_context: float = 0.0  # world-box crops: context added on every side, a fraction of the box (R-CNN's padding)
     demo_frames: int = 0  # oracle transitions put in the buffer before training
     pretrain_updates: int = 0  # updates on those demonstrations alone before collection starts (DQfD)
     guided: tuple[float, float] = (0.0, 0.0)  # guided exploration: P(oracle's positive action), annealed over
@@ -99,6 +102,7 @@ class Preset:
     cls_weight: float = 1.0
     cls_start_crops: int = 0  # crops of jittered test starts on training images, for the classifier (0: off)
     cls_start_fraction: float = 0.5  # the share of each classifier batch drawn from those crops
+    cls_flip: bool = False  # mirror a random half of those crops, left to right, as they are drawn
     eval_every: int = 0  # frames between evaluations on a test subset (0: only at the end)
     eval_images: int = 0  # images of that subset (0: the whole test split)
     checkpoint_every: int = 20_000  # frames
@@ -121,9 +125,9 @@ PRESETS: dict[str, Preset] = {
     # the CPU default: at most 30 minutes on a 2-core machine (one core per run)
     # (rectified crops: a person looks the same, upright, at every azimuth, which the CNN learns far sooner than the
     # rotated person of the paper's enclosing crop; see the README's results)
-    "quick": Preset(name="quick", total_frames=80_000, updates_per_batch=12, lr=2.5e-4, buffer_size=40_000,
+    "quick": Preset(name="quick", total_frames=80_000, updates_per_batch=15, lr=2.5e-4, buffer_size=40_000,
                     anneal_frames=50_000, demo_frames=5_000, guided=(0.5, 0.05), expert_margin=2.0, expert_trigger_iou=0.8,
-                    cls_start_crops=6_000, crop_mode="rectified", eval_every=16_000, eval_images=46),
+                    cls_start_crops=20_000, cls_flip=True, crop_mode="rectified", eval_every=16_000, eval_images=46),
     # the paper's scale, for a GPU: 224x224 crops, about 1e6 steps, C = 15000, lr 1e-4
     "paper": Preset(
         name="paper", crop_size=224, num_envs=32, total_frames=1_000_000, frames_per_batch=128, updates_per_batch=32,
@@ -186,7 +190,10 @@ def preset_from_config(config: dict) -> Preset:
     (so a checkpoint keeps the crop size, crop mode and episode rules it was trained with)."""
     try:
         fields = {k: (tuple(v) if isinstance(v, list) else v) for k, v in config["preset"].items()}
-        return get_preset(fields.pop("name")).replace(**fields)
+        base = get_preset(fields.pop("name"))
+        # a field the checkpoint lacks is newer than the run, which ran as the field's default does
+        absent = {f.name: f.default for f in dataclasses.fields(Preset) if f.name not in fields and f.name != "name"}
+        return base.replace(**absent).replace(**fields)
     except (KeyError, TypeError, AttributeError) as exc:
         raise ValueError(f"the checkpoint's configuration has no valid preset ({type(exc).__name__}: {exc})") from None
 
@@ -229,7 +236,8 @@ def make_env(
     elif images.shape[0] != len(dataset):
         raise ValueError(f"images holds {images.shape[0]} images but the dataset {len(dataset)}")
     if kind == "omni":
-        return OmniDetectionEnv(dataset.camera, images, boxes, valid, crop_mode=preset.crop_mode, **common)
+        return OmniDetectionEnv(dataset.camera, images, boxes, valid, crop_mode=preset.crop_mode,
+                                crop_context=preset.crop_context, **common)
     if kind == "image":
         return ImageBoxEnv.distorted(dataset.camera, images, boxes, valid, **common)
     if kind == "panorama":
@@ -326,7 +334,8 @@ def make_start_crops(dataset, preset: Preset, *, kind: str = "omni", device: str
     At test time the classifier scores the large start boxes; the agent's replayed crops
     hold few of those (one per episode), so part of each classifier batch comes from here.
     Starts are drawn uniformly (not biased to those holding a person, as training episodes
-    are), so both classes appear as they do at test time.
+    are), so both classes appear as they do at test time. With ``preset.cls_flip`` each
+    drawn batch has a random half of its crops mirrored (:class:`FlipHalf`).
     """
     count = preset.cls_start_crops
     if count <= 0:
@@ -341,9 +350,30 @@ def make_start_crops(dataset, preset: Preset, *, kind: str = "omni", device: str
             parts.append(td[: count - have])
             have += parts[-1].shape[0]
             bar.update(parts[-1].shape[0])
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(count), batch_size=start_crops_per_batch(preset))
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(count), batch_size=start_crops_per_batch(preset),
+                                    transform=FlipHalf() if preset.cls_flip else None)
     buffer.extend(torch.cat(parts).to("cpu"))
     return buffer
+
+
+class FlipHalf:
+    """Mirror a random half of a batch's images (``key``, (n, C, H, W)) left to right.
+
+    An augmentation for the classifier's start crops: a mirrored crop shows the same
+    scene, and its box covers the same share of each person, so the label stands. Draws
+    from torch's global generator (saved in checkpoints with the rest of the RNG state).
+    """
+
+    def __init__(self, key: str = "pixels", p: float = 0.5) -> None:
+        if not 0 <= p <= 1:
+            raise ValueError(f"p must be in [0, 1], got {p}")
+        self.key, self.p = key, p
+
+    def __call__(self, td: TensorDictBase) -> TensorDictBase:
+        x = td.get(self.key)
+        flip = (torch.rand(x.shape[0]) < self.p).to(x.device).reshape(-1, *([1] * (x.ndim - 1)))
+        td.set(self.key, torch.where(flip, x.flip(-1), x))
+        return td
 
 
 def start_crops_per_batch(preset: Preset) -> int:
@@ -351,6 +381,14 @@ def start_crops_per_batch(preset: Preset) -> int:
     if not 0 < preset.cls_start_fraction <= 1:
         raise ValueError(f"cls_start_fraction must be in (0, 1], got {preset.cls_start_fraction}")
     return max(1, round(preset.batch_size * preset.cls_start_fraction))
+
+
+def make_optimizer(net: torch.nn.Module, preset: Preset) -> torch.optim.Adam:
+    """Adam at ``preset.lr`` over every parameter (both heads and the shared layers), with
+    PyTorch's fused kernel where the parameters' device has one (4x faster a step on a CPU)."""
+    device = next(net.parameters()).device.type
+    fused = device in ("cpu", "cuda")
+    return torch.optim.Adam(net.parameters(), lr=preset.lr, fused=fused or None)
 
 
 def make_dqn_loss(actor: QValueActor, preset: Preset) -> tuple[DQNLoss, HardUpdate]:

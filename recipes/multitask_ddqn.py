@@ -25,7 +25,7 @@ from tqdm.auto import tqdm
 from omnidrl.data import get_dataset
 from omnidrl.evaluation import evaluate, format_paper_table
 from omnidrl.logging import RerunLogger
-from omnidrl.objectives import ClassificationLoss, ExpertMarginLoss
+from omnidrl.objectives import ClassificationLoss, ExpertMarginLoss, dqn_loss_with_values
 from omnidrl.training import (
     PRESETS,
     EnvFactory,
@@ -41,6 +41,7 @@ from omnidrl.training import (
     make_exploration,
     make_expert_modules,
     make_network,
+    make_optimizer,
     make_oracle,
     make_start_crops,
     parse_overrides,
@@ -143,7 +144,7 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
     # the classifier also learns on the large start boxes it scores at test time
     start_crops = make_start_crops(train_set, preset, kind=args.env_kind, device=args.device, seed=args.seed,
                                    unwarper=unwarper, images=env.data_images, progress=show) if cls_loss is not None else None
-    optim = torch.optim.Adam(net.parameters(), lr=preset.lr)
+    optim = make_optimizer(net, preset)
     buffer = make_replay_buffer(preset, scratch_dir=run_dir / "replay")
 
     frames, updates, start_time = 0, 0, time.time()
@@ -188,10 +189,10 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
     def update(batch) -> dict:
         """One Double-DQN step, then (alternately, as in the paper) one classifier step."""
         out = {}
-        loss_td = dqn_loss(batch)
+        loss_td, q_values = dqn_loss_with_values(dqn_loss, batch)  # the Q-values also serve the margin loss
         loss = loss_td["loss"]
         if margin_loss is not None:
-            m = margin_loss(batch)
+            m = margin_loss(batch, action_value=q_values)
             loss = loss + preset.expert_margin * m["loss_margin"]
             out["margin_loss"], out["expert_agreement"] = m["loss_margin"].item(), m["expert_agreement"].item()
         if cls_loss is not None and preset.cls_mode == "sum":

@@ -19,7 +19,7 @@ from torchrl.modules import QValueActor
 from omnidrl.camera import UnifiedCamera, look_down_pose
 from omnidrl.envs import NUM_ACTIONS, OmniDetectionEnv
 from omnidrl.modules import BoltzmannExploration, DQNNet, MultiTaskNet
-from omnidrl.objectives import ClassificationLoss, ExpertMarginLoss, pedestrian_labels
+from omnidrl.objectives import ClassificationLoss, ExpertMarginLoss, dqn_loss_with_values, pedestrian_labels
 from omnidrl.training import (
     get_preset,
     load_checkpoint,
@@ -28,6 +28,7 @@ from omnidrl.training import (
     make_dqn_loss,
     make_network,
     make_start_crops,
+    preset_from_config,
     replay_view,
     save_checkpoint,
     write_json,
@@ -247,6 +248,34 @@ def test_expert_margin_loss_value_and_the_labels_it_leaves_out():
         ExpertMarginLoss(net, iou_threshold=0.0)
 
 
+def test_dqn_loss_with_values_shares_the_margin_losss_forward_pass(env, batch):
+    """The Q-values read from the DQN loss are the online net's on the batch (a separate
+    forward pass), and DQN + margin from them has the gradients of the two computed apart."""
+    torch.manual_seed(0)
+    net = make_network("multitask", env, preset())
+    actor = make_actor(net, env)
+    loss, _ = make_dqn_loss(actor, preset())
+    data = batch.clone()
+    data["expert_action"] = torch.nn.functional.one_hot(torch.arange(16) % 9, 9)
+    data["iou"] = torch.linspace(0, 1, 16)[:, None]
+    margin = ExpertMarginLoss(actor, margin=0.8)
+    out, q = dqn_loss_with_values(loss, data.clone())
+    with torch.no_grad():
+        alone = actor(data.select(*actor.in_keys).copy())["action_value"]
+    torch.testing.assert_close(q.detach(), alone)
+    assert q.requires_grad
+    (out["loss"] + margin(data, action_value=q)["loss_margin"]).backward()
+    shared = [p.grad.clone() for p in net.parameters() if p.grad is not None]
+    net.zero_grad(set_to_none=True)
+    (loss(data.clone())["loss"] + margin(data)["loss_margin"]).backward()
+    apart = [p.grad.clone() for p in net.parameters() if p.grad is not None]
+    assert len(shared) == len(apart) > 0
+    for a, b in zip(shared, apart):
+        torch.testing.assert_close(a, b)
+    with pytest.raises(ValueError, match="action_value"):
+        margin(data, action_value=q[:, :4])
+
+
 def test_start_crops_are_the_envs_start_observations(tmp_path, write_tiny_dataset):
     """make_start_crops: the requested number of crops of jittered test starts, each with the
     coverage the env reports; both classes appear, and none when the preset asks for none."""
@@ -270,6 +299,40 @@ def test_start_crops_are_the_envs_start_observations(tmp_path, write_tiny_datase
     red = data["pixels"][:, 0].float().mean((1, 2)) - data["pixels"][:, 1].float().mean((1, 2))
     assert red[cov >= 0.5].mean() > red[cov == 0].mean() + 10
     assert make_start_crops(ds, preset(cls_start_crops=0)) is None
+
+
+def test_flip_half_mirrors_about_half_and_keeps_the_rest():
+    from omnidrl.training import FlipHalf
+
+    torch.manual_seed(0)
+    n = 2000
+    x = torch.randint(0, 256, (n, 3, 5, 7), dtype=torch.uint8)
+    cov = torch.rand(n, 1)
+    out = FlipHalf()(TensorDict({"pixels": x.clone(), "person_coverage": cov.clone()}, [n]))
+    same = (out["pixels"] == x).flatten(1).all(1)
+    mirrored = (out["pixels"] == x[..., torch.arange(6, -1, -1)]).flatten(1).all(1)
+    assert (same ^ mirrored).all()  # each crop is itself or its mirror image (random crops are never symmetric)
+    assert abs(int(mirrored.sum()) - n / 2) < 4 * (n / 4) ** 0.5  # Binomial(n, 1/2): 4 sigma
+    assert torch.equal(out["person_coverage"], cov)
+    assert torch.equal(FlipHalf(p=0.0)(TensorDict({"pixels": x.clone()}, [n]))["pixels"], x)
+    assert torch.equal(FlipHalf(p=1.0)(TensorDict({"pixels": x.clone()}, [n]))["pixels"], x.flip(-1))
+    with pytest.raises(ValueError, match="p must"):
+        FlipHalf(p=1.5)
+
+
+def test_preset_from_config_fields_the_checkpoint_lacks_take_their_default():
+    """A checkpoint written before a preset field existed ran as that field's default does,
+    whatever the named preset says now; stored fields win over both."""
+    import dataclasses
+
+    stored = dataclasses.asdict(get_preset("quick"))
+    del stored["cls_flip"]  # quick mirrors start crops now; an older quick run did not
+    stored["lr"] = 1e-3
+    p = preset_from_config({"preset": stored})
+    assert get_preset("quick").cls_flip is True and p.cls_flip is False
+    assert p.lr == 1e-3 and p.crop_mode == get_preset("quick").crop_mode
+    with pytest.raises(ValueError, match="preset"):
+        preset_from_config({})
 
 
 def test_pedestrian_labels_threshold():

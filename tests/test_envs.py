@@ -430,6 +430,34 @@ def test_rectified_crop_samples_the_rectangle(cam):
     assert (px[1] - uv[..., 1]).abs().max() <= 0.5 + 1e-3
 
 
+@pytest.mark.parametrize("mode", ["enclosing", "rectified"])
+def test_crop_context_widens_the_crop_around_the_box(cam, mode):
+    """With context c = 1/4 a 13-sample crop spans 1.5 box extents in steps of 1/8: its middle
+    9 x 9 samples are the 9-sample crop without context (same points, by hand)."""
+    box = (2.0, 0.3, 0.0, 0.6, 1.2)
+    plain = start_env(cam, box, images=ramp(cam), crop_size=9, crop_mode=mode).reset()
+    wide = start_env(cam, box, images=ramp(cam), crop_size=13, crop_mode=mode, crop_context=0.25).reset()
+    diff = (wide["pixels"][0, :, 2:11, 2:11].int() - plain["pixels"][0].int()).abs()
+    assert diff.max() <= 1  # both are rounded to integers
+    torch.testing.assert_close(wide["crop_bounds"], plain["crop_bounds"])  # the box's own bounds
+    # and the outer ring is really outside the box: the ramp's u and v reach beyond the plain crop's range
+    u_plain, u_wide = plain["pixels"][0, 0].int(), wide["pixels"][0, 0].int()
+    assert u_wide.max() > u_plain.max() + 2 or u_wide.min() < u_plain.min() - 2
+
+
+def test_crop_context_beyond_the_field_of_view_is_black(cam):
+    # a tall box far out: its context reaches past the image's edge; those samples are 0, none is NaN
+    box = (4.0, 0.0, 0.0, 1.0, 2.5)
+    image = torch.full((1, 3, cam.height, cam.width), 200, dtype=torch.uint8)
+    env = start_env(cam, box, images=image, crop_size=24, crop_mode="rectified", crop_context=0.5)
+    px = env.reset()["pixels"][0]
+    assert (px == 0).any() and (px == 200).any()
+    with pytest.raises(ValueError, match="crop_context"):
+        start_env(cam, box, crop_context=-0.1)
+    with pytest.raises(ValueError, match="crop_context"):
+        start_env(cam, box, crop_context=float("nan"))
+
+
 def test_rectified_crop_of_a_painted_region_is_uniform(cam):
     person = (2.0, 0.3, 0.0, 0.6, 1.2)
     image = paint(cam, [person], [RED])[None]

@@ -25,6 +25,11 @@ rectangle enclosing the box's distorted outline, resized to S×S bilinearly
 (:func:`~omnidrl.envs.base.crop_rectangles`, equal to kornia's ``crop_and_resize`` of that
 rectangle); with ``crop_mode="rectified"`` the box's 3D rectangle sampled on an
 S×S lattice through the camera model (``grid_sample``), upright as seen from the axis.
+``crop_context`` c widens either crop by c of its extent on every side (the rectangle's
+width and height in pixels, or the 3D rectangle's w and h), as R-CNN and Caicedo &
+Lazebnik pad their crops, so the agent sees whether its box cuts the person; the box's
+own region then spans the middle 1/(1 + 2c) of the crop. Context outside the image (or
+the camera's field of view) is black.
 
 Starts: evaluation uses the paper's test start, ``start_rho`` near the camera centre with
 large fixed ``start_size`` = (w, h) and ``num_starts`` β values evenly covering the circle.
@@ -41,7 +46,7 @@ import torch
 from torch import Tensor
 
 from ..camera import CameraModel
-from ..geometry import box_corners, box_image_bounds, box_mask, box_overlap
+from ..geometry import box_corners, box_image_bounds, box_mask, box_outline_area, box_overlap
 from .base import BoxSearchEnv, crop_rectangles, evenly_spaced_angles, parse_bounds, sample_grid
 
 __all__ = ["OmniDetectionEnv", "OMNI_ACTION_NAMES"]
@@ -57,6 +62,7 @@ class OmniDetectionEnv(BoxSearchEnv):
         images, gt_boxes, gt_valid: see :class:`~omnidrl.envs.base.BoxSearchEnv`
             (``gt_boxes`` are world boxes (M, P, 5)).
         crop_mode: ``"enclosing"`` or ``"rectified"``.
+        crop_context: context around the box in its crop, a fraction of the box's extent per side (0: none).
         rho_bounds, w_bounds, h_bounds: valid ranges (metres) of ρ, w and h.
         random_rho, random_w, random_h: ranges of random training starts.
         start_rho, start_size, num_starts, start_offset: the test starts.
@@ -84,6 +90,7 @@ class OmniDetectionEnv(BoxSearchEnv):
         gt_valid: Tensor,
         *,
         crop_mode: str = "enclosing",
+        crop_context: float = 0.0,
         rho_bounds: Sequence[float] = (0.3, 8.0),
         w_bounds: Sequence[float] = (0.15, 3.0),
         h_bounds: Sequence[float] = (0.3, 3.0),
@@ -101,6 +108,8 @@ class OmniDetectionEnv(BoxSearchEnv):
             raise TypeError(f"camera must be a camera model (UnifiedCamera, OCamCamera), got {type(camera).__name__}")
         if crop_mode not in ("enclosing", "rectified"):
             raise ValueError(f"crop_mode must be 'enclosing' or 'rectified', got {crop_mode!r}")
+        if not (math.isfinite(crop_context) and 0 <= crop_context <= 1):
+            raise ValueError(f"crop_context must be in [0, 1], got {crop_context}")
         if tuple(images.shape[-2:]) != (camera.height, camera.width):
             raise ValueError(
                 f"images are {images.shape[-1]}x{images.shape[-2]} but the camera's image_size is "
@@ -117,6 +126,7 @@ class OmniDetectionEnv(BoxSearchEnv):
         if len(start_size) != 2 or min(start_size) <= 0 or start_rho <= 0:
             raise ValueError(f"start_rho must be > 0 and start_size a positive (w, h), got {start_rho}, {start_size}")
         self.crop_mode = crop_mode
+        self.crop_context = float(crop_context)
         self.max_angular_width = max_angular_width
         device = kwargs.get("device", "cpu")
         self.camera = camera.to(device=device, dtype=torch.float32)
@@ -206,31 +216,47 @@ class OmniDetectionEnv(BoxSearchEnv):
         ok = self.valid_boxes(new) & (kind < 4)
         return torch.where(ok[..., None], new, box)
 
+    @property
+    def gt_areas(self) -> Tensor:
+        """(M, P) the pixel area of every ground-truth box's region, computed once (0 for padding)."""
+        if getattr(self, "_gt_areas", None) is None:
+            boxes = torch.where(self.data_valid[..., None], self.data_boxes, self._starts[0].to(self.data_boxes))
+            self._gt_areas = torch.where(self.data_valid, box_outline_area(self.camera, boxes), 0.0)
+        return self._gt_areas
+
     def image_overlap(self, box: Tensor, image_idx: Tensor) -> tuple[Tensor, Tensor]:
         gt = self.data_boxes[image_idx]  # (n, P, 5)
         extra = box.ndim - 2
         gt = gt.reshape(gt.shape[0], *([1] * extra), *gt.shape[1:])
-        inter, area_box, area_gt = box_overlap(self.camera, box.unsqueeze(-2), gt)
+        area = self.gt_areas[image_idx].reshape(gt.shape[:-1])
+        inter, area_box, area_gt = box_overlap(self.camera, box.unsqueeze(-2), gt, area_b=area)
         iou = inter / (area_box + area_gt - inter).clamp_min(1e-12)
         return iou, inter / area_gt.clamp_min(1e-12)
 
     def crop(self, box: Tensor, images: Tensor, slots: Tensor | None = None) -> tuple[Tensor, Tensor]:
         s = self.crop_size
         bounds = box_image_bounds(self.camera, box)
+        c = self.crop_context
         if self.crop_mode == "enclosing":
             u0, v0 = bounds[:, 0], bounds[:, 1]
             u1 = torch.maximum(bounds[:, 2], u0 + 1)
             v1 = torch.maximum(bounds[:, 3], v0 + 1)
+            if c:
+                du, dv = c * (u1 - u0), c * (v1 - v0)
+                u0, u1, v0, v1 = u0 - du, u1 + du, v0 - dv, v1 + dv
             return crop_rectangles(images, torch.stack((u0, v0, u1, v1), -1), s, slots), bounds
         # rectified: rows from the top edge down, columns from the β+ side (viewer's left) to β−
         corners = box_corners(box)  # (N, 4, 3): x1, x2, x3, x4
-        t = torch.linspace(0, 1, s, device=box.device)
+        t = torch.linspace(-c, 1 + c, s, device=box.device)
         top_left, top_right = corners[:, 3], corners[:, 2]
         bottom_left, bottom_right = corners[:, 1], corners[:, 0]
         left = top_left[:, None] + t[None, :, None] * (bottom_left - top_left)[:, None]  # (N, s, 3)
         right = top_right[:, None] + t[None, :, None] * (bottom_right - top_right)[:, None]
         points = left[:, :, None] + t[None, None, :, None] * (right - left)[:, :, None]  # (N, s, s, 3)
         pix = self.camera.project_world(points)
+        if c:  # context beyond the field of view samples black
+            seen = self.camera.visible_world(points) & torch.isfinite(pix).all(-1)
+            pix = torch.where(seen[..., None], pix, torch.full_like(pix, -1e4))
         grid = torch.stack(
             (2 * pix[..., 0] / (self.camera.width - 1) - 1, 2 * pix[..., 1] / (self.camera.height - 1) - 1), dim=-1
         )

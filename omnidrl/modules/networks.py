@@ -44,9 +44,12 @@ def _branch() -> nn.Sequential:
 
 
 def _check_pixels(pixels: Tensor, size: int) -> Tensor:
+    """Pixels (..., 3, S, S) as a float batch (n, 3, S, S) in [0, 1], channels-last (the
+    layout oneDNN's convolutions run fastest in, like the networks' weights)."""
     if pixels.ndim < 4 or pixels.shape[-3:] != (3, size, size):
         raise ValueError(f"pixels must have shape (..., 3, {size}, {size}), got {tuple(pixels.shape)}")
-    return pixels.to(torch.float32) / 255.0
+    x = pixels.reshape(-1, 3, size, size).to(torch.float32) / 255.0
+    return x.contiguous(memory_format=torch.channels_last)
 
 
 def _join(features: Tensor, extras: Sequence[Tensor], lead: torch.Size) -> Tensor:
@@ -87,10 +90,11 @@ class DQNNet(_Base):
         self.branch = _branch()
         feat = self._features_dim(self.trunk, self.branch)
         self.head = nn.Sequential(nn.Linear(feat + extra_dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, num_actions))
+        self.to(memory_format=torch.channels_last)
 
     def forward(self, pixels: Tensor, *extras: Tensor) -> Tensor:
         lead = pixels.shape[:-3]
-        x = _check_pixels(pixels, self.crop_size).reshape(-1, 3, self.crop_size, self.crop_size)
+        x = _check_pixels(pixels, self.crop_size)
         x = _join(self.branch(self.trunk(x)), extras, lead)
         return self.head(x).reshape(*lead, -1)
 
@@ -111,16 +115,17 @@ class MultiTaskNet(_Base):
         feat = self._features_dim(self.trunk, self.q_branch)
         self.q_head = nn.Sequential(nn.Linear(feat + extra_dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, num_actions))
         self.cls_head = nn.Sequential(nn.Linear(feat, cls_hidden), nn.ReLU(inplace=True), nn.Linear(cls_hidden, 2))
+        self.to(memory_format=torch.channels_last)
 
     def forward(self, pixels: Tensor, *extras: Tensor) -> Tensor:
         lead = pixels.shape[:-3]
-        x = _check_pixels(pixels, self.crop_size).reshape(-1, 3, self.crop_size, self.crop_size)
+        x = _check_pixels(pixels, self.crop_size)
         x = _join(self.q_branch(self.trunk(x)), extras, lead)
         return self.q_head(x).reshape(*lead, -1)
 
     def classify(self, pixels: Tensor) -> Tensor:
         lead = pixels.shape[:-3]
-        x = _check_pixels(pixels, self.crop_size).reshape(-1, 3, self.crop_size, self.crop_size)
+        x = _check_pixels(pixels, self.crop_size)
         return self.cls_head(self.cls_branch(self.trunk(x))).reshape(*lead, 2)
 
 
