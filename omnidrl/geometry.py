@@ -288,7 +288,7 @@ def _convex_intersection(qa: Tensor, qb: Tensor) -> tuple[Tensor, Tensor]:
     valid = valid & ~repeat
     count = valid.sum(-1, keepdim=True)
     order = torch.where(valid, angle, torch.full_like(angle, 10.0)).argsort(dim=-1)
-    keep = 8 if int(count.max()) <= 8 else points.shape[-2]
+    keep = 8 if count.numel() == 0 or int(count.max()) <= 8 else points.shape[-2]
     order = order[..., :keep]
     points = torch.gather(points, -2, order[..., None].expand(*order.shape, 2))
     valid = torch.gather(valid, -1, order)

@@ -89,6 +89,7 @@ class Preset:
     history_length: int = 10
     box_features: bool = True
     max_steps: int = 100
+    no_undo: bool = False  # a move may not reverse the last one (the env's action_mask; see omnidrl.envs.base)
     train_start: str = "mixed"
     crop_mode: str = "enclosing"
     crop_context: float = 0.0  # world-box crops: context added on every side, a fraction of the box (R-CNN's padding)
@@ -125,7 +126,7 @@ PRESETS: dict[str, Preset] = {
     # the CPU default: at most 30 minutes on a 2-core machine (one core per run)
     # (rectified crops: a person looks the same, upright, at every azimuth, which the CNN learns far sooner than the
     # rotated person of the paper's enclosing crop; see the README's results)
-    "quick": Preset(name="quick", total_frames=80_000, updates_per_batch=15, lr=2.5e-4, buffer_size=40_000,
+    "quick": Preset(name="quick", total_frames=80_000, updates_per_batch=15, no_undo=True, lr=2.5e-4, buffer_size=40_000,
                     anneal_frames=50_000, demo_frames=5_000, guided=(0.5, 0.05), expert_margin=2.0, expert_trigger_iou=0.8,
                     cls_start_crops=20_000, cls_flip=True, crop_mode="rectified", eval_every=16_000, eval_images=46),
     # the paper's scale, for a GPU: 224x224 crops, about 1e6 steps, C = 15000, lr 1e-4
@@ -227,6 +228,7 @@ def make_env(
         history_length=preset.history_length,
         box_features=preset.box_features,
         max_steps=preset.max_steps,
+        no_undo=preset.no_undo,
         device=device,
         seed=seed,
     )
@@ -275,7 +277,10 @@ def make_network(kind: str, env: BoxSearchEnv, preset: Preset) -> torch.nn.Modul
 def make_actor(net: torch.nn.Module, env: BoxSearchEnv) -> QValueActor:
     """The greedy Q-value actor: writes ``action_value``, ``action`` (one-hot), ``chosen_action_value``."""
     module = TensorDictModule(net, in_keys=observation_keys(env), out_keys=["action_value"])
-    return QValueActor(module, spec=env.action_spec, action_space="one-hot")
+    # with the env's no-undo rule, a forbidden action's value is set to the lowest float, so no
+    # argmax, Boltzmann draw or Double-DQN target ever picks it
+    mask = "action_mask" if env.no_undo else None
+    return QValueActor(module, spec=env.action_spec, action_space="one-hot", action_mask_key=mask)
 
 
 def make_classifier(net: MultiTaskNet) -> TensorDictModule:
@@ -400,13 +405,14 @@ def make_dqn_loss(actor: QValueActor, preset: Preset) -> tuple[DQNLoss, HardUpda
     return loss, updater
 
 
-REPLAY_KEYS = ("pixels", "action_history", "box_features", "person_coverage", "action", "expert_action", "iou")
+REPLAY_KEYS = ("pixels", "action_history", "box_features", "action_mask", "person_coverage", "action", "expert_action", "iou")
 
 
 def replay_view(data: TensorDictBase) -> TensorDictBase:
     """The entries of collected data worth storing: observations, action, and the next step's."""
     root = [k for k in REPLAY_KEYS if k in data.keys()]
-    nxt = [("next", k) for k in ("pixels", "action_history", "box_features", "reward", "done", "terminated", "truncated") if k in data["next"].keys()]
+    nxt = [("next", k) for k in ("pixels", "action_history", "box_features", "action_mask", "reward", "done", "terminated", "truncated")
+           if k in data["next"].keys()]
     return data.select(*root, *nxt)
 
 

@@ -30,6 +30,7 @@ from omnidrl.training import (
     make_classifier,
     make_env,
     make_network,
+    parse_overrides,
     write_json,
 )
 
@@ -51,6 +52,9 @@ def main(argv=None) -> dict:
     p.add_argument("--num-envs", type=int, default=64)
     p.add_argument("--out", default=None)
     p.add_argument("--no-record", action="store_true", help="do not write a Rerun recording")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
+                   help="change a field of the checkpoint's (or --preset's) preset for this evaluation, e.g. --set no_undo=true "
+                        "or --set max_steps=200; repeatable")
     p.add_argument("--rerun-spawn", action="store_true")
     p.add_argument("--rerun-connect", default=None, metavar="URL")
     args = p.parse_args(argv)
@@ -74,6 +78,11 @@ def main(argv=None) -> dict:
         out = Path(args.out or f"logs/eval-oracle-{kind}")
         name = f"oracle ({kind})"
 
+    try:
+        overrides = parse_overrides(args.overrides)
+        preset = preset.replace(**overrides)
+    except ValueError as exc:
+        sys.exit(f"error: {exc}")
     try:
         dataset = get_dataset(data)
         test_set = dataset.split(args.split)
@@ -126,7 +135,7 @@ def main(argv=None) -> dict:
         logger.log_eval(metrics)
         logger.close()
     write_json(out / ("metrics.json" if state is None else "eval_metrics.json"),
-               {"method": name, "data": data, "split": args.split, "min_people": args.min_people, **metrics})
+               {"method": name, "data": data, "split": args.split, "min_people": args.min_people, "overrides": overrides, **metrics})
     print(format_paper_table({name: metrics}))
     extra = {k: round(metrics[k], 4) for k in ("rmse_rho", "rmse_beta", "std_rho", "std_beta", "detections_per_s") if k in metrics}
     print(extra)

@@ -17,6 +17,7 @@ from omnidrl.envs import NUM_ACTIONS, TRIGGER, OmniDetectionEnv
 from omnidrl.envs.image_box import ImageBoxEnv
 from omnidrl.envs.oracle import GreedyIoUPolicy
 from omnidrl.geometry import box_image_bounds, box_iou, box_mask, box_overlap
+from omnidrl.modules.exploration import BoltzmannExploration
 
 F64 = torch.float64
 SIZE = 160
@@ -110,6 +111,7 @@ SPEC_CASES = {
     "enclosing+history+features": dict(crop_mode="enclosing", history_length=3, box_features=True),
     "rectified+history": dict(crop_mode="rectified", history_length=2),
     "enclosing+features": dict(crop_mode="enclosing", box_features=True),
+    "rectified+no_undo": dict(crop_mode="rectified", history_length=2, no_undo=True),
 }
 
 
@@ -280,6 +282,67 @@ def test_action_rules(cam):
     # the same rules through apply_action on a batch of arbitrary shape
     box = torch.tensor(start).expand(2, NUM_ACTIONS, 5)
     torch.testing.assert_close(env.apply_action(box, torch.arange(NUM_ACTIONS).expand(2, -1)), expected.expand(2, -1, -1), rtol=0, atol=2e-6)
+
+
+def test_no_undo_forbids_reversing_the_last_move(cam):
+    start = (2.2, 0.4, 0.0, 0.7, 1.5)
+    env = start_env(cam, start, num_envs=4, no_undo=True)
+    td = env.reset()
+    assert td["action_mask"].all()  # nothing to reverse yet
+    nxt, td = act(env, td, [0, 2, 4, 6])  # rho+, beta+, w+, h+
+    mask = nxt["action_mask"]
+    for slot, inverse in enumerate([1, 3, 5, 7]):
+        assert not mask[slot, inverse] and mask[slot].sum() == NUM_ACTIONS - 1
+    before = nxt["box"].clone()
+    # a forbidden move is refused: the box stays, the reward is 0, and the mask stays as it was
+    nxt, td = act(env, td, [1, 3, 5, 7])
+    torch.testing.assert_close(nxt["box"], before)
+    assert (nxt["reward"] == 0).all() and torch.equal(nxt["action_mask"], mask)
+    # another move is applied; then its reverse is the one forbidden
+    nxt, td = act(env, td, [2, 0, 6, 4])
+    torch.testing.assert_close(nxt["box"][0], torch.tensor(moved(tuple(before[0].tolist()), 2), dtype=torch.float32), rtol=0, atol=2e-6)
+    assert [int((~m).nonzero()) for m in nxt["action_mask"]] == [3, 1, 7, 5]
+    # a reset clears the rule, and without the option there is no mask at all
+    td.set("_reset", torch.tensor([[True], [False], [False], [False]]))
+    td = env.reset(td)
+    assert td["action_mask"][0].all() and not td["action_mask"][1].all()
+    assert "action_mask" not in start_env(cam, start).reset().keys()
+
+
+def test_no_undo_move_refused_by_bounds_is_not_a_last_move(cam):
+    # rho+ cannot pass rho_bounds' 8.0 here, so the last move applied is still beta+
+    env = start_env(cam, (8.0, 0.5, 0.0, 1.0, 1.0), no_undo=True)
+    td = env.reset()
+    _, td = act(env, td, [2])
+    nxt, td = act(env, td, [0])
+    assert not nxt["action_mask"][0, 3] and nxt["action_mask"][0, 1]
+
+
+def test_greedy_oracle_and_q_actor_respect_the_action_mask(cam):
+    """Both never pick a forbidden move, even where it is their best."""
+    from omnidrl.training import get_preset, make_actor
+
+    # on the person, beta+ overshoots: the oracle's best move is then back (beta-), which no_undo forbids
+    picks = {}
+    for rule in (False, True):
+        env = start_env(cam, PERSON, no_undo=rule)
+        _, td = act(env, env.reset(), [2])
+        picks[rule] = int(GreedyIoUPolicy(env, trigger_iou=0.99)(td.clone())["action"][0].argmax())
+    assert picks[False] == 3 and picks[True] not in (3, TRIGGER)
+    assert not td["action_mask"][0, 3]
+    # a Q-actor whose highest value is the forbidden action takes the next best
+    q = torch.tensor([0.0, 0.1, 0.2, 5.0, 0.3, 0.0, 0.0, 0.0, 1.0])
+
+    class FixedQ(torch.nn.Module):
+        def forward(self, pixels):
+            return q.expand(pixels.shape[0], -1)
+
+    actor = make_actor(FixedQ(), env)
+    out = actor(td.clone())
+    assert out["action"][0].argmax() == TRIGGER
+    assert out["action_value"][0, 3] < -1e30  # what Boltzmann and the Double-DQN target then see
+    probs = BoltzmannExploration(1.0, 1.0, 10).probabilities(out["action_value"][0])
+    assert probs[3] == 0 and torch.isclose(probs.sum(), torch.tensor(1.0))
 
 
 @pytest.mark.parametrize(

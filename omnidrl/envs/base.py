@@ -14,6 +14,12 @@ trigger (Caicedo & Lazebnik's formulation, which the paper follows):
   person as found (inhibition of return: found people are no longer targets and their
   region is blacked out in the image); every trigger restarts the box from a start, and
   the episode goes on until every person is found.
+- with ``no_undo``, a move may not reverse the last move applied (ρ+ right after ρ−, and so
+  on; :attr:`BoxSearchEnv.inverse_actions`): a greedy agent cannot then swing between two
+  boxes beside a person until it runs out of steps, and must trigger or try another move.
+  The allowed actions are in the observation's ``action_mask``, which TorchRL's
+  ``QValueActor(action_mask_key="action_mask")`` respects; a forbidden move is refused
+  (the box stays, reward 0), like a move out of bounds.
 
 Subclasses define the box parameterisation: how actions move a box, the IoU, the crop,
 and the start boxes. Observations (all in the root of the TensorDict):
@@ -35,6 +41,8 @@ and the start boxes. Observations (all in the root of the TensorDict):
     the last L actions, one-hot, newest first.
 ``box_features`` float32 (N, F), optional
     the box normalised to roughly [−1, 1] (subclass-defined).
+``action_mask`` bool (N, 9), with ``no_undo``
+    the actions allowed next (all but the reverse of the last move applied).
 """
 
 from __future__ import annotations
@@ -90,11 +98,13 @@ class BoxSearchEnv(EnvBase):
         step_fraction: α, the size of a move relative to the box (0.2).
         iou_threshold: τ; trigger_reward: η; max_steps: the truncation limit.
         continue_after_trigger: inhibition of return (see the module docstring).
+        no_undo: forbid reversing the last move (see the module docstring).
         device, seed: where tensors live; the seed of the env's own generator.
     """
 
     box_dim: int = 5
     action_names: tuple[str, ...] = ()
+    inverse_actions: tuple[int, ...] = (-1,) * NUM_ACTIONS  # the move reversing each action (-1: none)
 
     def __init__(
         self,
@@ -113,6 +123,7 @@ class BoxSearchEnv(EnvBase):
         trigger_reward: float = 10.0,
         max_steps: int = 100,
         continue_after_trigger: bool = False,
+        no_undo: bool = False,
         positive_start_prob: float = 0.75,
         positive_start_coverage: float = 0.3,
         device: torch.device | str = "cpu",
@@ -148,6 +159,7 @@ class BoxSearchEnv(EnvBase):
         self.trigger_reward = trigger_reward
         self.max_steps = max_steps
         self.continue_after_trigger = continue_after_trigger
+        self.no_undo = bool(no_undo)
         if not 0 <= positive_start_prob <= 1 or not 0 < positive_start_coverage <= 1:
             raise ValueError(f"positive_start_prob must be in [0, 1] and positive_start_coverage in (0, 1], got {positive_start_prob}, {positive_start_coverage}")
         self.positive_start_prob = positive_start_prob
@@ -168,6 +180,8 @@ class BoxSearchEnv(EnvBase):
         self.step_count = torch.zeros(n, 1, dtype=torch.long, device=dev)
         self.history = torch.zeros(n, max(history_length, 1), NUM_ACTIONS, device=dev)
         self.found = torch.zeros(n, p, dtype=torch.bool, device=dev)
+        self.last_move = torch.full((n,), -1, dtype=torch.long, device=dev)  # the last move applied (-1: none yet)
+        self._inverse = torch.tensor(self.inverse_actions, dtype=torch.long, device=dev)
         self._images = torch.zeros(n, 3, h, w, dtype=torch.uint8, device=dev)
         self._images_stale = torch.zeros(n, dtype=torch.bool)  # slots whose uint8 copy lags images_float
         self.images_float = torch.zeros(n, 3, h, w, dtype=torch.float32, device=dev)
@@ -265,6 +279,8 @@ class BoxSearchEnv(EnvBase):
         if self.use_box_features:
             f = self.normalise_box(self.box).shape[-1]
             obs["box_features"] = Unbounded(shape=(n, f), device=self.device)
+        if self.no_undo:
+            obs["action_mask"] = Categorical(2, shape=(n, NUM_ACTIONS), dtype=torch.bool, device=self.device)
         self.observation_spec = Composite(obs, shape=shape, device=self.device)
         self.action_spec = OneHot(NUM_ACTIONS, shape=(n, NUM_ACTIONS), device=self.device)
         self.reward_spec = Unbounded(shape=(n, 1), device=self.device)
@@ -275,6 +291,23 @@ class BoxSearchEnv(EnvBase):
             shape=shape,
             device=self.device,
         )
+
+    # ------------------------------------------------------------------ the no-undo rule
+    def action_mask(self, slots: Tensor | None = None) -> Tensor:
+        """(n, 9) bool: the actions allowed next in ``slots`` (all slots by default); with
+        ``no_undo``, every action but the reverse of the slot's last move."""
+        last = self.last_move if slots is None else self.last_move[slots]
+        mask = torch.ones(last.shape[0], NUM_ACTIONS, dtype=torch.bool, device=self.device)
+        if self.no_undo:
+            inv = torch.where(last >= 0, self._inverse[last.clamp_min(0)], torch.full_like(last, -1))
+            rows = (inv >= 0).nonzero().flatten()
+            mask[rows, inv[rows]] = False
+        return mask
+
+    def _forbidden(self, action: Tensor) -> Tensor:
+        """(N,) bool: whether each slot's ``action`` reverses its last move."""
+        inv = torch.where(self.last_move >= 0, self._inverse[self.last_move.clamp_min(0)], torch.full_like(self.last_move, -1))
+        return (inv >= 0) & (action == inv)
 
     # ------------------------------------------------------------------ per-slot views
     @property
@@ -363,6 +396,8 @@ class BoxSearchEnv(EnvBase):
             out["action_history"] = self.history[idx_slots, : self.history_length].flatten(1).clone()
         if self.use_box_features:
             out["box_features"] = self.normalise_box(box).to(torch.float32)
+        if self.no_undo:
+            out["action_mask"] = self.action_mask(idx_slots)
         if every:
             self._current_iou = iou
             self._last_obs = TensorDict(out, batch_size=self.batch_size, device=self.device)
@@ -390,6 +425,7 @@ class BoxSearchEnv(EnvBase):
         self.found[slots] = False
         self.step_count[slots] = 0
         self.history[slots] = 0
+        self.last_move[slots] = -1
         box, self._start_target = self._start_boxes(slots)
         self.box[slots] = box.to(self.box.dtype)
 
@@ -442,6 +478,11 @@ class BoxSearchEnv(EnvBase):
         old_iou = self._current_iou
         trigger = action == TRIGGER
         new_box = self.apply_action(self.box, action)
+        if self.no_undo:
+            forbidden = self._forbidden(action)
+            new_box = torch.where(forbidden[:, None], self.box, new_box)
+            applied = (new_box != self.box).any(-1) & ~trigger
+            self.last_move = torch.where(applied, action, self.last_move)
         new_target = self._target(new_box, slots)
         new_iou = new_target[0]
         move_reward = torch.sign(new_iou - old_iou)
@@ -465,6 +506,7 @@ class BoxSearchEnv(EnvBase):
             if trigger.any():
                 s = slots[trigger]
                 self.box[s] = self._start_boxes(s)[0].to(self.box.dtype)
+                self.last_move[s] = -1
             remaining = (self.data_valid[self.image_index] & ~self.found).any(-1)
             terminated = trigger & ~remaining
         truncated = (self.step_count.squeeze(-1) >= self.max_steps) & ~terminated

@@ -66,6 +66,7 @@ class ImageBoxEnv(BoxSearchEnv):
 
     box_dim = 4
     action_names = IMAGE_ACTION_NAMES
+    inverse_actions = (1, 0, 3, 2, 5, 4, -1, -1, -1)  # right <-> left, up <-> down, bigger <-> smaller
 
     def __init__(
         self,

@@ -81,6 +81,7 @@ class OmniDetectionEnv(BoxSearchEnv):
 
     box_dim = 5
     action_names = OMNI_ACTION_NAMES
+    inverse_actions = (1, 0, 3, 2, 5, 4, 7, 6, -1)  # rho+ <-> rho-, beta+ <-> beta-, w+ <-> w-, h+ <-> h-
 
     def __init__(
         self,

@@ -19,6 +19,8 @@ class GreedyIoUPolicy(TensorDictModuleBase):
     best pair if that pair gains (a box can need a move that only pays after another,
     e.g. widening before shifting); when no pair gains either, it triggers.
 
+    With the env's ``no_undo`` rule it never takes a forbidden move (``action_mask``).
+
     It reads the ground truth through ``env`` (any :class:`BoxSearchEnv`), so it only
     works on TensorDicts of that env's batch. Writes ``action`` (one-hot, N × 9) and
     ``action_value`` (N × 9): the IoU each move would reach, and the current IoU for the
@@ -61,20 +63,24 @@ class GreedyIoUPolicy(TensorDictModuleBase):
         iou = env.pairwise_iou(candidates, slots)  # (n, 8, P)
         usable = (env.data_valid[env.image_index] & ~env.found)[:, None, :]
         gains = torch.where(usable, iou, torch.full_like(iou, -1.0)).amax(-1).clamp_min(0.0)  # (n, 8)
+        allowed = None
+        if env.no_undo:  # a move the env forbids gains nothing (nor does a pair that begins with it)
+            allowed = tensordict.get("action_mask")[:, :TRIGGER] if "action_mask" in tensordict.keys() else env.action_mask()[:, :TRIGGER]
+            gains = torch.where(allowed, gains, torch.zeros_like(gains))
         current = tensordict.get("iou").reshape(n)
         best_gain, best = gains.max(-1)
         # look two moves ahead only where the box already overlaps someone: from nowhere, two
         # moves rarely reach a person either, and the look-ahead costs 64 IoUs a slot
         stuck = (best_gain <= current + self.min_gain) & (current < env.iou_threshold) & (current > 0)
         if stuck.any():
-            best, best_gain = self._look_ahead(candidates, slots, stuck, best, best_gain, usable)
+            best, best_gain = self._look_ahead(candidates, slots, stuck, best, best_gain, usable, allowed)
         trigger = (current >= self.trigger_iou) | (best_gain <= current + self.min_gain)
         action = torch.where(trigger, torch.full_like(best, TRIGGER), best)
         tensordict.set(self.action_key, torch.nn.functional.one_hot(action, NUM_ACTIONS).to(torch.long))
         tensordict.set(self.value_key, torch.cat((gains, current[:, None]), dim=-1).to(torch.float32))
         return tensordict
 
-    def _look_ahead(self, candidates, slots, stuck, best, best_gain, usable):
+    def _look_ahead(self, candidates, slots, stuck, best, best_gain, usable, allowed=None):
         """For stuck slots, the first move (and IoU) of the best two-move sequence."""
         env = self.env
         s = slots[stuck]
@@ -86,6 +92,8 @@ class GreedyIoUPolicy(TensorDictModuleBase):
         )
         iou = env.pairwise_iou(second.reshape(m, TRIGGER * TRIGGER, d), s)  # (m, 64, P)
         iou = torch.where(usable[stuck], iou, torch.full_like(iou, -1.0)).amax(-1).clamp_min(0.0)
+        if allowed is not None:
+            iou = torch.where(allowed[stuck].repeat_interleave(TRIGGER, dim=-1), iou, torch.zeros_like(iou))
         pair_gain, pair = iou.max(-1)
         best, best_gain = best.clone(), best_gain.clone()
         best[stuck] = torch.div(pair, TRIGGER, rounding_mode="floor")
