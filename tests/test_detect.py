@@ -225,6 +225,17 @@ def workspace(cam, tmp_path_factory):
     return root
 
 
+def test_detector_keeps_the_checkpoints_episode_rules(workspace, cam):
+    """A checkpoint trained with the no-undo rule and crop context is searched with both."""
+    state = torch.load(workspace / "multitask-omni.pt", weights_only=False)
+    state["config"] = {**state["config"], "preset": {**state["config"]["preset"], "no_undo": True, "crop_context": 0.1}}
+    save_checkpoint(workspace / "rules.pt", state)
+    detector = Detector.from_checkpoint(workspace / "rules.pt", cam)
+    env = detector._env(torch.zeros(1, 3, SIZE, SIZE, dtype=torch.uint8))
+    assert env.no_undo and env.crop_context == 0.1
+    assert "action_mask" in detector.policy.in_keys
+
+
 def run_detect(*args):
     sys.path.insert(0, str(REPO / "recipes"))
     try:
