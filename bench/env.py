@@ -6,7 +6,8 @@ renderer is unavailable), crops of ``--crop-size`` (84) pixels, resets included 
 ``step_and_maybe_reset``). The batched env does one ``step`` for all slots; the loop does
 one ``step`` per slot. Prints both rates (slot steps per second) and their ratio, and the
 batched rate with the eight moves only (no trigger, hence no resets), which isolates what
-the resets cost.
+the resets cost. With ``--repeats R`` both sides are measured R times, alternately (so a
+passing load hits both alike), and the medians are reported with the range of the ratio.
 
     python bench/env.py                 # 16 rendered images, about a minute on a CPU
     python bench/env.py --quick         # 4 images, fewer steps: a few seconds
@@ -100,12 +101,13 @@ def main() -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--repeats", type=int, default=1, help="measure both sides this many times, alternately; report medians")
     p.add_argument("--quick", action="store_true", help="4 images and 10 steps: a check that it runs")
     args = p.parse_args()
     if args.quick:
         args.images, args.steps = min(args.images, 4), min(args.steps, 10)
-    if args.num_envs < 1 or args.steps < 1 or args.images < 1:
-        p.error("--num-envs, --steps and --images must be >= 1")
+    if args.num_envs < 1 or args.steps < 1 or args.images < 1 or args.repeats < 1:
+        p.error("--num-envs, --steps, --images and --repeats must be >= 1")
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -120,18 +122,23 @@ def main() -> None:
     g = torch.Generator().manual_seed(args.seed)
     actions = torch.randint(0, NUM_ACTIONS, (warmup + args.steps, args.num_envs), generator=g)
 
-    batched_rate = slot_steps_per_second([batched], actions, warmup, sync)
-    loop_rate = slot_steps_per_second(singles, actions, warmup, sync)
-    # the same batched env with the eight moves only: no episode ends (for --steps < max_steps - 3 = 97), so no
-    # resets; the difference with the first rate is what the resets cost
-    moves_rate = slot_steps_per_second([batched], actions % (NUM_ACTIONS - 1), warmup, sync)
+    batched_rates, loop_rates, moves_rates = [], [], []
+    for _ in range(args.repeats):
+        batched_rates.append(slot_steps_per_second([batched], actions, warmup, sync))
+        loop_rates.append(slot_steps_per_second(singles, actions, warmup, sync))
+        # the same batched env with the eight moves only: no episode ends (for --steps < max_steps - 3 = 97), so
+        # no resets; the difference with the first rate is what the resets cost
+        moves_rates.append(slot_steps_per_second([batched], actions % (NUM_ACTIONS - 1), warmup, sync))
+    median = lambda xs: sorted(xs)[len(xs) // 2]  # noqa: E731
+    batched_rate, loop_rate, moves_rate = median(batched_rates), median(loop_rates), median(moves_rates)
+    ratios = [b / l for b, l in zip(batched_rates, loop_rates)]
     print(f"{args.images} {source} images {args.image_size}x{args.image_size}, crops {args.crop_size}x{args.crop_size} "
           f"({args.crop_mode}), N = {args.num_envs}, {args.steps} timed steps, device {device}, "
-          f"torch threads {torch.get_num_threads()}")
+          f"torch threads {torch.get_num_threads()}" + (f", median of {args.repeats} alternate runs" if args.repeats > 1 else ""))
     rows = [
         (f"one batched env (N = {args.num_envs})", f"{batched_rate:9.1f} slot steps/s"),
         (f"{args.num_envs} batch-1 envs stepped in a loop", f"{loop_rate:9.1f} slot steps/s"),
-        ("ratio", f"{batched_rate / loop_rate:9.1f}x"),
+        ("ratio", f"{batched_rate / loop_rate:9.1f}x" + (f"  (runs: {min(ratios):.1f}x to {max(ratios):.1f}x)" if args.repeats > 1 else "")),
         ("one batched env, moves only (no resets)", f"{moves_rate:9.1f} slot steps/s"),
     ]
     width = max(len(label) for label, _ in rows)

@@ -90,7 +90,8 @@ def env_rate(scenes: Scenes, preset, num_envs: int, steps: int) -> float:
     from omnidrl.envs import NUM_ACTIONS, OmniDetectionEnv
 
     env = OmniDetectionEnv(scenes.camera, scenes.images, scenes.gt, scenes.valid, num_envs=num_envs, crop_size=preset.crop_size,
-                           history_length=preset.history_length, box_features=preset.box_features, crop_mode=preset.crop_mode)
+                           history_length=preset.history_length, box_features=preset.box_features, crop_mode=preset.crop_mode,
+                           crop_context=preset.crop_context, no_undo=preset.no_undo)
     g = torch.Generator().manual_seed(0)
     td = env.reset()
     for t in range(steps + 3):
