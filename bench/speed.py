@@ -88,10 +88,10 @@ def agent_rate(scenes: Scenes, preset, weights, num_envs: int = 64) -> dict:
 
 def env_rate(scenes: Scenes, preset, num_envs: int, steps: int) -> float:
     from omnidrl.envs import NUM_ACTIONS, OmniDetectionEnv
+    from omnidrl.training import env_options
 
-    env = OmniDetectionEnv(scenes.camera, scenes.images, scenes.gt, scenes.valid, num_envs=num_envs, crop_size=preset.crop_size,
-                           history_length=preset.history_length, box_features=preset.box_features, crop_mode=preset.crop_mode,
-                           crop_context=preset.crop_context, no_undo=preset.no_undo)
+    env = OmniDetectionEnv(scenes.camera, scenes.images, scenes.gt, scenes.valid, num_envs=num_envs,
+                           **env_options(preset))
     g = torch.Generator().manual_seed(0)
     td = env.reset()
     for t in range(steps + 3):

@@ -139,7 +139,7 @@ class Detector:
         file for one that is not a checkpoint, was trained on another environment, or does not
         fit the network its own configuration describes.
         """
-        from .training import classifier_scorer, load_checkpoint, load_weights, make_actor, make_classifier, make_network, preset_from_config
+        from .training import classifier_scorer, env_options, load_checkpoint, load_weights, make_actor, make_classifier, make_network, preset_from_config
 
         state = load_checkpoint(path)
         try:
@@ -151,9 +151,7 @@ class Detector:
         if kind != "omni":
             raise ValueError(f"{path}: the agent was trained on the {kind!r} environment (pixel boxes); detection needs a "
                              "world-box agent trained on the 'omni' environment (multitask_ddqn.py or ddqn.py)")
-        options = dict(crop_size=preset.crop_size, crop_mode=preset.crop_mode, crop_context=preset.crop_context,
-                       history_length=preset.history_length, box_features=preset.box_features, max_steps=preset.max_steps,
-                       no_undo=preset.no_undo)
+        options = env_options(preset)
         detector = cls(camera, None, None, env_options=options, device=device, **kwargs)
         probe = detector._env(torch.zeros(1, 3, camera.height, camera.width, dtype=torch.uint8))
         net = load_weights(make_network(network, probe, preset), state["network"], path, preset)

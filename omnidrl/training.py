@@ -39,6 +39,7 @@ __all__ = [
     "load_weights",
     "parse_overrides",
     "make_env",
+    "env_options",
     "make_network",
     "make_optimizer",
     "make_actor",
@@ -220,26 +221,15 @@ def make_env(
     image, "SotA") or ``"panorama"`` (Caicedo on the unwarped panorama, "SotAU"; needs
     ``unwarper``).
     """
-    common = dict(
-        num_envs=num_envs or preset.num_envs,
-        crop_size=preset.crop_size,
-        mode=mode,
-        train_start=preset.train_start,
-        history_length=preset.history_length,
-        box_features=preset.box_features,
-        max_steps=preset.max_steps,
-        no_undo=preset.no_undo,
-        device=device,
-        seed=seed,
-    )
+    common = dict(num_envs=num_envs or preset.num_envs, mode=mode, train_start=preset.train_start, device=device, seed=seed,
+                  **env_options(preset, kind))
     boxes, valid = dataset.boxes()
     if images is None:
         images = dataset.load_images()
     elif images.shape[0] != len(dataset):
         raise ValueError(f"images holds {images.shape[0]} images but the dataset {len(dataset)}")
     if kind == "omni":
-        return OmniDetectionEnv(dataset.camera, images, boxes, valid, crop_mode=preset.crop_mode,
-                                crop_context=preset.crop_context, **common)
+        return OmniDetectionEnv(dataset.camera, images, boxes, valid, **common)
     if kind == "image":
         return ImageBoxEnv.distorted(dataset.camera, images, boxes, valid, **common)
     if kind == "panorama":
@@ -247,6 +237,17 @@ def make_env(
             raise ValueError("kind='panorama' needs an unwarper")
         return ImageBoxEnv.panorama(unwarper, images, boxes, valid, **common)
     raise ValueError(f"kind must be 'omni', 'image' or 'panorama', got {kind!r}")
+
+
+def env_options(preset: Preset, kind: str = "omni") -> dict[str, Any]:
+    """The environment arguments a preset fixes: the crop size, the observation's extras, the
+    episode rules and, for ``kind`` ``"omni"`` (:class:`OmniDetectionEnv`), the world-box crop's
+    mode and context. Every env built for a checkpoint's agent takes these."""
+    options = dict(crop_size=preset.crop_size, history_length=preset.history_length, box_features=preset.box_features,
+                   max_steps=preset.max_steps, no_undo=preset.no_undo)
+    if kind == "omni":
+        options.update(crop_mode=preset.crop_mode, crop_context=preset.crop_context)
+    return options
 
 
 def observation_keys(env: BoxSearchEnv) -> list[str]:
@@ -391,9 +392,8 @@ def start_crops_per_batch(preset: Preset) -> int:
 def make_optimizer(net: torch.nn.Module, preset: Preset) -> torch.optim.Adam:
     """Adam at ``preset.lr`` over every parameter (both heads and the shared layers), with
     PyTorch's fused kernel where the parameters' device has one (4x faster a step on a CPU)."""
-    device = next(net.parameters()).device.type
-    fused = device in ("cpu", "cuda")
-    return torch.optim.Adam(net.parameters(), lr=preset.lr, fused=fused or None)
+    fused = True if next(net.parameters()).device.type in ("cpu", "cuda") else None  # None: torch's default
+    return torch.optim.Adam(net.parameters(), lr=preset.lr, fused=fused)
 
 
 def make_dqn_loss(actor: QValueActor, preset: Preset) -> tuple[DQNLoss, HardUpdate]:

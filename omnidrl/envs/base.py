@@ -293,20 +293,25 @@ class BoxSearchEnv(EnvBase):
         )
 
     # ------------------------------------------------------------------ the no-undo rule
+    def _reverse_of_last(self, slots: Tensor | None = None) -> Tensor:
+        """(n,) the move that would reverse each slot's last move (-1: none)."""
+        last = self.last_move if slots is None else self.last_move[slots]
+        return torch.where(last >= 0, self._inverse[last.clamp_min(0)], torch.full_like(last, -1))
+
     def action_mask(self, slots: Tensor | None = None) -> Tensor:
         """(n, 9) bool: the actions allowed next in ``slots`` (all slots by default); with
         ``no_undo``, every action but the reverse of the slot's last move."""
-        last = self.last_move if slots is None else self.last_move[slots]
-        mask = torch.ones(last.shape[0], NUM_ACTIONS, dtype=torch.bool, device=self.device)
+        n = self.num_envs if slots is None else slots.numel()
+        mask = torch.ones(n, NUM_ACTIONS, dtype=torch.bool, device=self.device)
         if self.no_undo:
-            inv = torch.where(last >= 0, self._inverse[last.clamp_min(0)], torch.full_like(last, -1))
+            inv = self._reverse_of_last(slots)
             rows = (inv >= 0).nonzero().flatten()
             mask[rows, inv[rows]] = False
         return mask
 
     def _forbidden(self, action: Tensor) -> Tensor:
         """(N,) bool: whether each slot's ``action`` reverses its last move."""
-        inv = torch.where(self.last_move >= 0, self._inverse[self.last_move.clamp_min(0)], torch.full_like(self.last_move, -1))
+        inv = self._reverse_of_last()
         return (inv >= 0) & (action == inv)
 
     # ------------------------------------------------------------------ per-slot views

@@ -128,6 +128,7 @@ class OmniDetectionEnv(BoxSearchEnv):
             raise ValueError(f"start_rho must be > 0 and start_size a positive (w, h), got {start_rho}, {start_size}")
         self.crop_mode = crop_mode
         self.crop_context = float(crop_context)
+        self._gt_areas: Tensor | None = None
         self.max_angular_width = max_angular_width
         device = kwargs.get("device", "cpu")
         self.camera = camera.to(device=device, dtype=torch.float32)
@@ -220,7 +221,7 @@ class OmniDetectionEnv(BoxSearchEnv):
     @property
     def gt_areas(self) -> Tensor:
         """(M, P) the pixel area of every ground-truth box's region, computed once (0 for padding)."""
-        if getattr(self, "_gt_areas", None) is None:
+        if self._gt_areas is None:
             boxes = torch.where(self.data_valid[..., None], self.data_boxes, self._starts[0].to(self.data_boxes))
             self._gt_areas = torch.where(self.data_valid, box_outline_area(self.camera, boxes), 0.0)
         return self._gt_areas
