@@ -99,8 +99,11 @@ def main(argv=None) -> dict:
         from omnidrl.data.unwarp import Unwarper
 
         unwarper = Unwarper(dataset.camera)
-    env = make_env(test_set, preset, kind=kind, mode="eval", num_envs=min(args.num_envs, 6 * len(test_set)),
-                   device=args.device, unwarper=unwarper)
+    try:
+        env = make_env(test_set, preset, kind=kind, mode="eval", num_envs=min(args.num_envs, 6 * len(test_set)),
+                       device=args.device, unwarper=unwarper)
+    except ValueError as exc:  # a preset value the environment rejects (e.g. from --set)
+        sys.exit(f"error: preset {preset.name!r}: {exc}")
 
     if state is not None:
         try:

@@ -127,7 +127,10 @@ def main(argv=None, *, network: str = "multitask", env_kind: str = "omni", recip
         from omnidrl.data.unwarp import Unwarper
 
         unwarper = Unwarper(dataset.camera)
-    env = make_env(train_set, preset, kind=args.env_kind, device=args.device, seed=args.seed, unwarper=unwarper)
+    try:
+        env = make_env(train_set, preset, kind=args.env_kind, device=args.device, seed=args.seed, unwarper=unwarper)
+    except ValueError as exc:  # a preset value the environment rejects (e.g. from --set)
+        sys.exit(f"error: preset {preset.name!r}: {exc}")
 
     # model: Q-network (+ classifier sharing the first convolutions), Boltzmann exploration
     net = make_network(args.network, env, preset).to(args.device)

@@ -85,6 +85,7 @@ def runs(tmp_path_factory, write_tiny_dataset):
     garbage.write_bytes(b"this is not a checkpoint")
     r.start("bad_checkpoint", "evaluate.py", "--checkpoint", garbage, "--out", base / "garbage", background=True)
     r.start("bad_set", "multitask_ddqn.py", *smoke, "--set", "lr=fast", "--out", base / "bad_set", background=True)
+    r.start("bad_value", "multitask_ddqn.py", *smoke, "--set", "crop_context=2", "--out", base / "bad_value", background=True)
     yield r
     r.stop()
 
@@ -137,6 +138,11 @@ def test_bad_preset_override_is_one_clear_error(runs):
     assert res.returncode != 0 and "Traceback" not in res.stderr
     assert "error: --set 'lr=fast': lr takes a float" in res.stderr
     assert not (runs.base / "bad_set").exists()  # refused before anything was written
+    # a well-formed value the environment rejects: one line naming it, nothing written either
+    res = runs.result("bad_value")
+    assert res.returncode != 0 and "Traceback" not in res.stderr
+    assert "error: preset 'smoke': crop_context must be in [0, 1], got 2.0" in res.stderr
+    assert not (runs.base / "bad_value").exists()
 
 
 def test_multitask_resume(runs):
