@@ -90,6 +90,7 @@ class Preset:
     history_length: int = 10
     box_features: bool = True
     max_steps: int = 100
+    reward_iou: float = 0.0  # the IoU from which a trigger is rewarded (0: the env's tau, which still judges detections)
     no_undo: bool = False  # a move may not reverse the last one (the env's action_mask; see omnidrl.envs.base)
     train_start: str = "mixed"
     crop_mode: str = "enclosing"
@@ -127,7 +128,7 @@ PRESETS: dict[str, Preset] = {
     # the CPU default: at most 30 minutes on a 2-core machine (one core per run)
     # (rectified crops: a person looks the same, upright, at every azimuth, which the CNN learns far sooner than the
     # rotated person of the paper's enclosing crop; see the README's results)
-    "quick": Preset(name="quick", total_frames=80_000, updates_per_batch=15, no_undo=True, lr=2.5e-4, buffer_size=40_000,
+    "quick": Preset(name="quick", total_frames=88_000, updates_per_batch=15, no_undo=True, lr=2.5e-4, buffer_size=40_000,
                     anneal_frames=50_000, demo_frames=5_000, guided=(0.5, 0.05), expert_margin=2.0, expert_trigger_iou=0.8,
                     cls_start_crops=20_000, cls_flip=True, crop_mode="rectified", eval_every=16_000, eval_images=46),
     # the paper's scale, for a GPU: 224x224 crops, about 1e6 steps, C = 15000, lr 1e-4
@@ -244,7 +245,7 @@ def env_options(preset: Preset, kind: str = "omni") -> dict[str, Any]:
     episode rules and, for ``kind`` ``"omni"`` (:class:`OmniDetectionEnv`), the world-box crop's
     mode and context. Every env built for a checkpoint's agent takes these."""
     options = dict(crop_size=preset.crop_size, history_length=preset.history_length, box_features=preset.box_features,
-                   max_steps=preset.max_steps, no_undo=preset.no_undo)
+                   max_steps=preset.max_steps, no_undo=preset.no_undo, reward_iou=preset.reward_iou or None)
     if kind == "omni":
         options.update(crop_mode=preset.crop_mode, crop_context=preset.crop_context)
     return options

@@ -269,6 +269,14 @@ def tiny(tmp_path_factory, write_tiny_dataset):
     return root, get_dataset(root).split("test")
 
 
+@pytest.mark.parametrize("kind", ["omni", "image"])
+def test_make_env_takes_the_presets_reward_iou(tiny, kind):
+    _, test_set = tiny
+    for value, expected in ((0.0, 0.6), (0.7, 0.7)):  # 0: the env's tau
+        env = make_env(test_set, get_preset("smoke", reward_iou=value), kind=kind, mode="eval", num_envs=1)
+        assert env.iou_threshold == 0.6 and env.reward_iou == pytest.approx(expected)
+
+
 def test_exhaustive_search_with_a_small_network(tiny, one_thread):
     _, test_set = tiny
     preset = get_preset("smoke")

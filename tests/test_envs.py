@@ -436,6 +436,12 @@ def test_trigger_reward_and_termination(cam):
         torch.testing.assert_close(nxt["box"], td["box"])  # the trigger does not move the box
     env = start_env(cam, starts[2], iou_threshold=0.8 * truth[2], trigger_reward=3.0)  # the knobs are honoured
     assert act(env, env.reset(), [TRIGGER])[0]["reward"].item() == 3.0
+    # reward_iou moves the rewarded IoU alone: a trigger between tau and it is punished
+    for value, reward_iou, expected in ((truth[1], truth[1] + 0.01, -10.0), (truth[1], truth[1] - 0.01, 10.0), (truth[2], truth[2] - 0.01, 10.0)):
+        env = start_env(cam, starts[truth.index(value)], reward_iou=reward_iou)
+        assert env.iou_threshold == 0.6 and act(env, env.reset(), [TRIGGER])[0]["reward"].item() == expected
+    with pytest.raises(ValueError, match="reward_iou"):
+        start_env(cam, PERSON, reward_iou=1.5)
 
 
 def test_truncation_at_max_steps(cam):
@@ -608,6 +614,21 @@ def test_inhibition_of_return(cam):
     # a reset restores the image
     td = env.reset()
     assert torch.equal(env.images[0], images[0])
+
+
+def test_reward_iou_does_not_change_what_is_found(cam):
+    # a trigger at 0.6 <= IoU < reward_iou is punished, yet tau still marks the person found
+    a = PERSON
+    dbeta = 2 * math.atan(a[3] / (2 * a[0]))
+    b = (a[0], a[1] + 3 * ALPHA * dbeta) + a[2:]
+    near = (a[0] + 0.1,) + a[1:]
+    assert 0.6 <= iou(cam, near, a) < 0.99
+    images, gt, valid = dataset(cam, [(a, b)])
+    env = OmniDetectionEnv(cam, images, gt, valid, num_envs=1, crop_size=24, mode="eval", num_starts=1, start_rho=near[0],
+                           start_offset=near[1], start_size=(near[3], near[4]), continue_after_trigger=True, reward_iou=0.995)
+    nxt, _ = act(env, env.reset(), [TRIGGER])
+    assert nxt["reward"].item() == -10.0 and not nxt["done"].item()
+    torch.testing.assert_close(nxt["target_box"][0], gt[0, 1])  # a is found: b is the target now
 
 
 # ---------------------------------------------------------------------- the oracle

@@ -21,8 +21,8 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 RECIPES = REPO / "recipes"
 METRIC_KEYS = {"avg_steps", "avg_iou", "correct_pct", "rmse_rho", "rmse_beta", "std_rho", "std_beta", "train_steps", "detections_per_s"}
-# preset overrides of the multitask run: the classifier's start crops, and the labelling oracle's trigger level
-OVERRIDES = ("--set", "cls_start_crops=12", "--set", "expert_trigger_iou=0.75", "--set", "cls_flip=true", "--set", "no_undo=true")
+# preset overrides of the multitask run: the classifier's start crops, the labelling oracle's trigger level, the episode rules
+OVERRIDES = ("--set", "cls_start_crops=12", "--set", "expert_trigger_iou=0.75", "--set", "cls_flip=true", "--set", "no_undo=true", "--set", "reward_iou=0.7")
 TIMEOUT = 900  # seconds per subprocess; a smoke run takes a few seconds, far more on a loaded machine
 
 
@@ -131,6 +131,7 @@ def test_multitask_smoke(runs):
     # --set reached the preset, and the checkpoint records it
     assert state["config"]["preset"]["cls_start_crops"] == 12 and state["config"]["preset"]["expert_trigger_iou"] == 0.75
     assert state["config"]["preset"]["cls_flip"] is True and state["config"]["preset"]["no_undo"] is True
+    assert state["config"]["preset"]["reward_iou"] == 0.7
 
 
 def test_bad_preset_override_is_one_clear_error(runs):

@@ -8,6 +8,8 @@ trigger (Caicedo & Lazebnik's formulation, which the paper follows):
   (+1 better, −1 worse, 0 unchanged);
 - the trigger's reward is ``+trigger_reward`` when IoU ≥ ``iou_threshold``, else
   ``−trigger_reward`` (τ = 0.6 and η = 10 by default, see the project's paper notes);
+  ``reward_iou`` can set a stricter IoU for that reward alone (a training margin: a
+  detection is still judged correct at τ);
 - the target is the person the current box overlaps most (re-chosen after every move);
 - an episode ends on the trigger (``terminated``) or after ``max_steps`` steps
   (``truncated``). With ``continue_after_trigger`` a correct trigger instead marks that
@@ -97,6 +99,8 @@ class BoxSearchEnv(EnvBase):
         box_features: whether to add ``box_features`` to the observation.
         step_fraction: α, the size of a move relative to the box (0.2).
         iou_threshold: τ; trigger_reward: η; max_steps: the truncation limit.
+        reward_iou: the IoU from which a trigger earns ``+trigger_reward`` (None: τ); τ
+            still judges a detection and marks a person found.
         continue_after_trigger: inhibition of return (see the module docstring).
         no_undo: forbid reversing the last move (see the module docstring).
         device, seed: where tensors live; the seed of the env's own generator.
@@ -121,6 +125,7 @@ class BoxSearchEnv(EnvBase):
         step_fraction: float = 0.2,
         iou_threshold: float = 0.6,
         trigger_reward: float = 10.0,
+        reward_iou: float | None = None,
         max_steps: int = 100,
         continue_after_trigger: bool = False,
         no_undo: bool = False,
@@ -142,6 +147,8 @@ class BoxSearchEnv(EnvBase):
             raise ValueError(f"step_fraction must be in (0, 1), got {step_fraction}")
         if not 0 < iou_threshold <= 1:
             raise ValueError(f"iou_threshold must be in (0, 1], got {iou_threshold}")
+        if reward_iou is not None and not 0 < reward_iou <= 1:
+            raise ValueError(f"reward_iou must be in (0, 1] or None, got {reward_iou}")
         if max_steps < 1 or history_length < 0:
             raise ValueError(f"max_steps must be >= 1 and history_length >= 0, got {max_steps}, {history_length}")
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
@@ -157,6 +164,7 @@ class BoxSearchEnv(EnvBase):
         self.step_fraction = step_fraction
         self.iou_threshold = iou_threshold
         self.trigger_reward = trigger_reward
+        self.reward_iou = iou_threshold if reward_iou is None else float(reward_iou)
         self.max_steps = max_steps
         self.continue_after_trigger = continue_after_trigger
         self.no_undo = bool(no_undo)
@@ -491,7 +499,7 @@ class BoxSearchEnv(EnvBase):
         new_target = self._target(new_box, slots)
         new_iou = new_target[0]
         move_reward = torch.sign(new_iou - old_iou)
-        hit = old_iou >= self.iou_threshold
+        hit = old_iou >= self.reward_iou
         trigger_reward = torch.where(hit, self.trigger_reward, -self.trigger_reward)
         reward = torch.where(trigger, trigger_reward, move_reward)
         self.box = torch.where(trigger[:, None], self.box, new_box)
@@ -502,7 +510,7 @@ class BoxSearchEnv(EnvBase):
         terminated = trigger.clone()
         if self.continue_after_trigger:
             # every trigger restarts the search; a correct one also marks its person found
-            found_now = trigger & hit
+            found_now = trigger & (old_iou >= self.iou_threshold)
             if found_now.any():
                 s = slots[found_now]
                 idx = self._target(self.box[s], s)[1]
