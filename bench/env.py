@@ -9,8 +9,14 @@ batched rate with the eight moves only (no trigger, hence no resets), which isol
 the resets cost. With ``--repeats R`` both sides are measured R times, alternately (so a
 passing load hits both alike), and the medians are reported with the range of the ratio.
 
+Each crop backend (``--backends``: ``kornia``, the environment's default, resamples with
+kornia's ``remap``; ``torch`` calls ``grid_sample`` itself) is measured in turn, and a last
+table times the crop alone: N crops of rectangles by each backend and by kornia's general
+``crop_and_resize`` (a perspective warp, which the environment does not use for that reason).
+
     python bench/env.py                 # 16 rendered images, about a minute on a CPU
     python bench/env.py --quick         # 4 images, fewer steps: a few seconds
+    python bench/env.py --crop-mode rectified --repeats 3
     python bench/env.py --device cuda --threads 4
 """
 
@@ -25,6 +31,7 @@ from tqdm import tqdm
 
 from omnidrl.camera import UnifiedCamera, look_down_pose
 from omnidrl.envs import NUM_ACTIONS, OmniDetectionEnv
+from omnidrl.envs.base import CROP_BACKENDS, crop_rectangles
 from omnidrl.geometry import box_mask
 
 
@@ -98,6 +105,7 @@ def main() -> None:
     p.add_argument("--image-size", type=int, default=640)
     p.add_argument("--steps", type=int, default=60, help="timed steps of every slot")
     p.add_argument("--crop-mode", default="enclosing", choices=("enclosing", "rectified"))
+    p.add_argument("--backends", nargs="+", default=list(CROP_BACKENDS), choices=CROP_BACKENDS, help="crop backends to measure")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     p.add_argument("--seed", type=int, default=0)
@@ -114,14 +122,25 @@ def main() -> None:
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
 
     camera, images, boxes, valid, source = make_dataset(args.images, args.image_size)
+    print(f"{args.images} {source} images {args.image_size}x{args.image_size}, crops {args.crop_size}x{args.crop_size} "
+          f"({args.crop_mode}), N = {args.num_envs}, {args.steps} timed steps, device {device}, "
+          f"torch threads {torch.get_num_threads()}" + (f", median of {args.repeats} alternate runs" if args.repeats > 1 else ""))
+    print("| crop backend | one batched env (slot steps/s) | batch-1 envs in a loop | ratio | batched, moves only |")
+    print("|---|---|---|---|---|")
+    for backend in args.backends:
+        print(measure_backend(backend, camera, images, boxes, valid, args, device, sync))
+    print(crop_table(images, args, device, sync))
+
+
+def measure_backend(backend: str, camera, images, boxes, valid, args, device, sync) -> str:
+    """One table row: the batched env against the loop of batch-1 envs, with this crop backend."""
     options = dict(crop_size=args.crop_size, crop_mode=args.crop_mode, history_length=10, box_features=True,
-                   device=device, seed=args.seed)
+                   device=device, seed=args.seed, crop_backend=backend)
     batched = OmniDetectionEnv(camera, images, boxes, valid, num_envs=args.num_envs, **options)
     singles = [OmniDetectionEnv(camera, images, boxes, valid, num_envs=1, **options) for _ in range(args.num_envs)]
     warmup = 3
     g = torch.Generator().manual_seed(args.seed)
     actions = torch.randint(0, NUM_ACTIONS, (warmup + args.steps, args.num_envs), generator=g)
-
     batched_rates, loop_rates, moves_rates = [], [], []
     for _ in range(args.repeats):
         batched_rates.append(slot_steps_per_second([batched], actions, warmup, sync))
@@ -130,20 +149,36 @@ def main() -> None:
         # no resets; the difference with the first rate is what the resets cost
         moves_rates.append(slot_steps_per_second([batched], actions % (NUM_ACTIONS - 1), warmup, sync))
     median = lambda xs: sorted(xs)[len(xs) // 2]  # noqa: E731
-    batched_rate, loop_rate, moves_rate = median(batched_rates), median(loop_rates), median(moves_rates)
     ratios = [b / l for b, l in zip(batched_rates, loop_rates)]
-    print(f"{args.images} {source} images {args.image_size}x{args.image_size}, crops {args.crop_size}x{args.crop_size} "
-          f"({args.crop_mode}), N = {args.num_envs}, {args.steps} timed steps, device {device}, "
-          f"torch threads {torch.get_num_threads()}" + (f", median of {args.repeats} alternate runs" if args.repeats > 1 else ""))
-    rows = [
-        (f"one batched env (N = {args.num_envs})", f"{batched_rate:9.1f} slot steps/s"),
-        (f"{args.num_envs} batch-1 envs stepped in a loop", f"{loop_rate:9.1f} slot steps/s"),
-        ("ratio", f"{batched_rate / loop_rate:9.1f}x" + (f"  (runs: {min(ratios):.1f}x to {max(ratios):.1f}x)" if args.repeats > 1 else "")),
-        ("one batched env, moves only (no resets)", f"{moves_rate:9.1f} slot steps/s"),
-    ]
-    width = max(len(label) for label, _ in rows)
-    for label, value in rows:
-        print(f"{label.ljust(width)} : {value}")
+    spread = f" ({min(ratios):.1f}x to {max(ratios):.1f}x)" if args.repeats > 1 else ""
+    return (f"| {backend} | {median(batched_rates):.0f} | {median(loop_rates):.0f} | "
+            f"{median(batched_rates) / median(loop_rates):.1f}x{spread} | {median(moves_rates):.0f} |")
+
+
+def crop_table(images, args, device, sync, calls: int = 20) -> str:
+    """Milliseconds per call cropping N rectangles from N images, by each backend and by kornia's crop_and_resize."""
+    from kornia.geometry.transform import crop_and_resize
+
+    n = args.num_envs
+    src = images[torch.arange(n) % images.shape[0]].to(device, torch.float32)
+    g = torch.Generator().manual_seed(args.seed)
+    lo = torch.rand(n, 2, generator=g) * (args.image_size * 0.6)
+    rects = torch.cat((lo, lo + 40 + torch.rand(n, 2, generator=g) * args.image_size * 0.3), 1).to(device)
+    u0, v0, u1, v1 = rects.unbind(-1)
+    quads = torch.stack((torch.stack((u0, v0), -1), torch.stack((u1, v0), -1), torch.stack((u1, v1), -1), torch.stack((u0, v1), -1)), 1)
+    ways = {f"crop_rectangles, {b}": (lambda b=b: crop_rectangles(src, rects, args.crop_size, backend=b)) for b in CROP_BACKENDS}
+    ways["kornia crop_and_resize (perspective warp)"] = lambda: crop_and_resize(src, quads, (args.crop_size, args.crop_size),
+                                                                                align_corners=True)
+    lines = [f"\n| crop of {n} rectangles ({args.crop_size}x{args.crop_size}) | ms per call |", "|---|---|"]
+    for name, fn in ways.items():
+        fn()
+        sync()
+        start = time.perf_counter()
+        for _ in range(calls):
+            fn()
+        sync()
+        lines.append(f"| {name} | {1e3 * (time.perf_counter() - start) / calls:.2f} |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

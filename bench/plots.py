@@ -83,20 +83,17 @@ def gallery(checkpoint: Path, data: str, images: int, out: Path, tile: int = 320
     from omnidrl.data import get_dataset
     from omnidrl.evaluation import evaluate
     from omnidrl.geometry import box_outline
-    from omnidrl.training import (classifier_scorer, first_images, load_checkpoint, make_actor, preset_from_config,
-                                  make_classifier, make_env, make_network)
+    from omnidrl.agent import Agent, checkpoint_config
+    from omnidrl.checkpoint import load_checkpoint
+    from omnidrl.envs import first_images, make_env
 
-    state = load_checkpoint(checkpoint)
-    config = state["config"]
-    preset = preset_from_config(config)
+    config = checkpoint_config(load_checkpoint(checkpoint), checkpoint)
     test = first_images(get_dataset(data).split("test"), images)
-    env = make_env(test, preset, mode="eval", num_envs=min(64, 6 * len(test)))
-    net = make_network(config["network"], env, preset)
-    net.load_state_dict(state["network"])
-    net.eval()
-    scorer = classifier_scorer(make_classifier(net)) if config["network"] == "multitask" else None
+    env = make_env(test, config, mode="eval", num_envs=min(64, 6 * len(test)))
+    agent, _ = Agent.load(checkpoint, env)
+    agent.eval()
     with torch.no_grad():
-        _, records = evaluate(env, make_actor(net, env), scorer, progress=False)
+        _, records = evaluate(env, agent.actor, agent.scorer(), progress=False)
     camera = test.camera.to("cpu", torch.float64)
     boxes, valid = test.boxes()
     tiles = []

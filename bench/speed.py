@@ -64,31 +64,33 @@ class Scenes:
 
 
 def load_agent(checkpoint: Path | None):
-    from omnidrl.training import get_preset, load_checkpoint, preset_from_config
+    """The checkpoint's config and path, or the quick preset for an untrained multi-task network."""
+    from omnidrl.agent import checkpoint_config
+    from omnidrl.checkpoint import load_checkpoint
+    from omnidrl.config import get_preset
 
     if checkpoint is not None and checkpoint.is_file():
-        state = load_checkpoint(checkpoint)
-        return preset_from_config(state["config"]), state["network"], str(checkpoint)
+        return checkpoint_config(load_checkpoint(checkpoint), checkpoint), checkpoint, str(checkpoint)
     return get_preset("quick"), None, "untrained multi-task network"
 
 
-def agent_rate(scenes: Scenes, preset, weights, num_envs: int = 64) -> dict:
+def agent_rate(scenes: Scenes, preset, checkpoint, num_envs: int = 64) -> dict:
+    from omnidrl.agent import Agent, extra_dim
+    from omnidrl.envs import make_env
     from omnidrl.evaluation import evaluate
-    from omnidrl.training import classifier_scorer, make_actor, make_classifier, make_env, make_network
+    from omnidrl.modules import MultiTaskNet
 
     env = make_env(scenes, preset, mode="eval", num_envs=num_envs)
-    net = make_network("multitask", env, preset)
-    if weights is not None:
-        net.load_state_dict(weights)
-    net.eval()
+    agent = Agent.load(checkpoint, env)[0] if checkpoint is not None else Agent(MultiTaskNet(preset.env.crop_size, extra_dim(env)), env)
+    agent.eval()
     with torch.no_grad():
-        m, _ = evaluate(env, make_actor(net, env), classifier_scorer(make_classifier(net)), progress=False)
-    return {"detections_per_s": m["detections_per_s"], "net_evals": m["net_evals_per_image"], "correct_pct": m["correct_pct"]}, env, net
+        m, _ = evaluate(env, agent.actor, agent.scorer(), progress=False)
+    return {"detections_per_s": m["detections_per_s"], "net_evals": m["net_evals_per_image"], "correct_pct": m["correct_pct"]}, env, agent.network
 
 
 def env_rate(scenes: Scenes, preset, num_envs: int, steps: int) -> float:
     from omnidrl.envs import NUM_ACTIONS, OmniDetectionEnv
-    from omnidrl.training import env_options
+    from omnidrl.envs import env_options
 
     env = OmniDetectionEnv(scenes.camera, scenes.images, scenes.gt, scenes.valid, num_envs=num_envs,
                            **env_options(preset))
@@ -158,7 +160,7 @@ def main(argv=None) -> dict:
     torch.set_num_threads(args.threads)
     preset, weights, agent_name = load_agent(args.checkpoint)
     result: dict = {"agent": agent_name, "threads": args.threads, "machine": platform.platform(), "torch": torch.__version__,
-                    "images_per_size": args.images, "crop_size": preset.crop_size}
+                    "images_per_size": args.images, "crop_size": preset.env.crop_size}
 
     # 1. every method at 640
     scenes = {640: Scenes(640, args.images)}

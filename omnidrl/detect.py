@@ -84,9 +84,9 @@ class Detector:
     Args:
         camera: the frames' calibration (a :class:`~omnidrl.camera.UnifiedCamera`).
         policy: the greedy agent (``pixels`` and the env's extra inputs → one-hot ``action``,
-            ``action_value``), e.g. :func:`omnidrl.training.make_actor`.
+            ``action_value``), e.g. :attr:`omnidrl.agent.Agent.actor`.
         scorer: P(pedestrian) (N,) of a TensorDict of crops (``pixels``), e.g.
-            :func:`omnidrl.training.classifier_scorer`; None for agents without a classifier.
+            :meth:`omnidrl.agent.Agent.scorer`; None for agents without a classifier.
         env_options: keyword arguments of :class:`~omnidrl.envs.OmniDetectionEnv` the agent
             was trained with (crop_size, crop_mode, history_length, box_features, max_steps).
         select_threshold: a start runs when its score is at least this.
@@ -136,29 +136,25 @@ class Detector:
         """The agent of a training recipe's ``checkpoint.pt`` with its crop and episode settings.
 
         Raises :class:`FileNotFoundError` for a missing file and :class:`ValueError` naming the
-        file for one that is not a checkpoint, was trained on another environment, or does not
-        fit the network its own configuration describes.
+        file for one that is not a weights-only checkpoint, was trained on another environment,
+        or whose network does not fit its own configuration.
         """
-        from .training import classifier_scorer, env_options, load_checkpoint, load_weights, make_actor, make_classifier, make_network, preset_from_config
+        from .agent import Agent, checkpoint_config
+        from .checkpoint import load_checkpoint
+        from .envs.factory import env_options
 
         state = load_checkpoint(path)
-        try:
-            config = state["config"]
-            kind, network = config["env"], config["network"]
-            preset = preset_from_config(config)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise ValueError(f"{path}: not a checkpoint of an OmniDRL training recipe ({type(exc).__name__}: {exc})") from None
+        kind = (state.get("run") or {}).get("env")
         if kind != "omni":
             raise ValueError(f"{path}: the agent was trained on the {kind!r} environment (pixel boxes); detection needs a "
-                             "world-box agent trained on the 'omni' environment (multitask_ddqn.py or ddqn.py)")
-        options = env_options(preset)
+                             "world-box agent trained on the 'omni' environment (multitask_ddqn.py, ddqn.py)")
+        options = env_options(checkpoint_config(state, path))
         detector = cls(camera, None, None, env_options=options, device=device, **kwargs)
         probe = detector._env(torch.zeros(1, 3, camera.height, camera.width, dtype=torch.uint8))
-        net = load_weights(make_network(network, probe, preset), state["network"], path, preset)
-        net.to(detector.device).eval()
-        detector.policy = make_actor(net, probe)
-        detector.scorer = classifier_scorer(make_classifier(net)) if network == "multitask" else None
-        detector.config = config
+        agent, _ = Agent.load(path, probe, device=detector.device)
+        agent.eval()
+        detector.policy, detector.scorer = agent.actor, agent.scorer()
+        detector.config = {"run": state["run"], "config": state["config"], "network": state["network"]["class"]}
         return detector
 
     # ------------------------------------------------------------------ pieces

@@ -30,7 +30,7 @@ from omnidrl.evaluation import multi_person_metrics
 from omnidrl.geometry import box_iou
 from omnidrl.logging import RerunLogger, detection_blueprint
 from omnidrl.ocam import load_camera
-from omnidrl.training import write_json
+from omnidrl.io import write_json
 
 
 def parse_args(argv) -> argparse.Namespace:

@@ -15,24 +15,16 @@ from pathlib import Path
 
 import torch
 
+from omnidrl.agent import Agent, checkpoint_config
+from omnidrl.checkpoint import load_checkpoint
+from omnidrl.cli import user_errors
+from omnidrl.config import get_preset, parse_overrides
 from omnidrl.data import get_dataset
-from omnidrl.envs.oracle import GreedyIoUPolicy
+from omnidrl.data.unwarp import Unwarper
+from omnidrl.envs import GreedyIoUPolicy, first_images, make_env
 from omnidrl.evaluation import evaluate, format_paper_table
+from omnidrl.io import write_json
 from omnidrl.logging import RerunLogger
-from omnidrl.training import (
-    classifier_scorer,
-    first_images,
-    get_preset,
-    load_weights,
-    preset_from_config,
-    load_checkpoint,
-    make_actor,
-    make_classifier,
-    make_env,
-    make_network,
-    parse_overrides,
-    write_json,
-)
 
 
 def main(argv=None) -> dict:
@@ -61,59 +53,41 @@ def main(argv=None) -> dict:
 
     state = None
     if args.checkpoint:
-        try:
-            state = load_checkpoint(args.checkpoint)
-        except (FileNotFoundError, ValueError) as exc:
-            sys.exit(f"error: {exc}")
-        config = state["config"]
-        try:
-            preset = preset_from_config(config)
-        except ValueError as exc:
-            sys.exit(f"error: {args.checkpoint}: {exc}")
-        kind, data = config["env"], args.data or config["data"]
+        with user_errors():
+            state = load_checkpoint(args.checkpoint)  # weights only: a file that needs code to unpickle is refused
+            preset = checkpoint_config(state, args.checkpoint)
+        run = state["run"]
+        kind, data = run["env"], args.data or run["data"]
         out = Path(args.out or Path(args.checkpoint).parent)
-        name = f"{config['recipe']} ({config['network']}, {kind})"
+        name = f"{run['recipe']} ({state['network']['class'].rpartition(':')[2]}, {kind})"
     else:
         preset, kind, data = get_preset(args.preset), args.env or "omni", args.data or "synth-921"
         out = Path(args.out or f"logs/eval-oracle-{kind}")
         name = f"oracle ({kind})"
 
-    try:
+    with user_errors():
         overrides = parse_overrides(args.overrides)
         preset = preset.replace(**overrides)
-    except ValueError as exc:
-        sys.exit(f"error: {exc}")
-    try:
+    with user_errors(f"--data {data}: "):
         dataset = get_dataset(data)
         test_set = dataset.split(args.split)
-    except (FileNotFoundError, ValueError) as exc:
-        sys.exit(f"error: --data {data}: {exc}")
     if args.min_people > 0:
         test_set = type(test_set)(test_set.root, test_set.camera, [r for r in test_set.records if len(r.people) >= args.min_people],
                                   f"{test_set.name}[people>={args.min_people}]", test_set.meta)
     test_set = first_images(test_set, args.images)
     if len(test_set) == 0:
         sys.exit(f"error: the {args.split!r} split of {data} has no images")
-    unwarper = None
-    if kind == "panorama":
-        from omnidrl.data.unwarp import Unwarper
-
-        unwarper = Unwarper(dataset.camera)
-    try:
+    unwarper = Unwarper(dataset.camera) if kind == "panorama" else None
+    with user_errors(f"preset {preset.name!r}: "):  # a preset value the environment rejects (e.g. from --set)
         env = make_env(test_set, preset, kind=kind, mode="eval", num_envs=min(args.num_envs, 6 * len(test_set)),
                        device=args.device, unwarper=unwarper)
-    except ValueError as exc:  # a preset value the environment rejects (e.g. from --set)
-        sys.exit(f"error: preset {preset.name!r}: {exc}")
 
     if state is not None:
-        try:
-            net = load_weights(make_network(state["config"]["network"], env, preset), state["network"], args.checkpoint, preset)
-        except ValueError as exc:
-            sys.exit(f"error: {exc}")
-        net.to(args.device).eval()
-        policy = make_actor(net, env)
-        scorer = classifier_scorer(make_classifier(net)) if state["config"]["network"] == "multitask" else None
-        train_steps = state["frames"]
+        with user_errors():
+            agent, _ = Agent.load(args.checkpoint, env, device=args.device)
+        agent.eval()
+        policy, scorer = agent.actor, agent.scorer()
+        train_steps = (state.get("training") or {}).get("frames", 0)
     else:
         policy = GreedyIoUPolicy(env)
         scorer = lambda td: td.get("iou").reshape(-1)  # noqa: E731 - the oracle's "classifier": the true IoU

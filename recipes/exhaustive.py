@@ -27,7 +27,11 @@ from omnidrl.data import get_dataset
 from omnidrl.data.dataset import DatasetError
 from omnidrl.evaluation import format_paper_table
 from omnidrl.geometry import box_overlap
-from omnidrl.training import first_images, load_checkpoint, load_weights, make_env, make_network, preset_from_config, write_json
+from omnidrl.agent import Agent, checkpoint_config
+from omnidrl.checkpoint import load_checkpoint
+from omnidrl.cli import user_errors
+from omnidrl.envs import first_images, make_env
+from omnidrl.io import write_json
 
 
 def parse_sizes(text: str) -> tuple[tuple[float, float], ...]:
@@ -65,25 +69,17 @@ def main(argv=None) -> dict:
         sys.exit("error: need --images >= 0, --batch-size >= 1 and --threads >= 1")
     torch.set_num_threads(args.threads)
     show = not args.no_progress
-    try:
-        state = load_checkpoint(args.checkpoint)
-    except (FileNotFoundError, ValueError) as exc:
-        sys.exit(f"error: {exc}")
-    config = state["config"]
-    if config.get("network") != "multitask":
-        sys.exit(f"error: {args.checkpoint} holds a {config.get('network')!r} network; the search needs the multi-task "
-                 "network's classification branch (a multitask_ddqn.py checkpoint)")
-    if config.get("env", "omni") != "omni":
-        sys.exit(f"error: {args.checkpoint} was trained on the {config['env']!r} environment; the search needs world boxes ('omni')")
+    with user_errors():
+        state = load_checkpoint(args.checkpoint)  # weights only: a file that needs code to unpickle is refused
+        preset = checkpoint_config(state, args.checkpoint)
+    run = state["run"]
+    if run.get("env", "omni") != "omni":
+        sys.exit(f"error: {args.checkpoint} was trained on the {run['env']!r} environment; the search needs world boxes ('omni')")
     try:
         spec = GridSpec(rho=(args.rho_min, args.rho_max), rho_ratio=args.rho_ratio, sizes=args.sizes, beta_step=args.beta_step)
     except ValueError as exc:
         sys.exit(f"error: grid: {exc}")
-    try:
-        preset = preset_from_config(config)
-    except ValueError as exc:
-        sys.exit(f"error: {args.checkpoint}: {exc}")
-    data = args.data or config["data"]
+    data = args.data or run["data"]
     try:
         dataset = get_dataset(data, progress=show)
         test_set = first_images(dataset.split(args.split), args.images)
@@ -94,11 +90,12 @@ def main(argv=None) -> dict:
     out = Path(args.out or f"logs/exhaustive-{Path(args.checkpoint).resolve().parent.name}")
 
     env = make_env(test_set, preset, kind="omni", mode="eval", num_envs=1, device=args.device)
-    try:
-        net = load_weights(make_network("multitask", env, preset), state["network"], args.checkpoint, preset)
-    except ValueError as exc:
-        sys.exit(f"error: {exc}")
-    net.to(args.device).eval()
+    with user_errors():
+        agent, _ = Agent.load(args.checkpoint, env, device=args.device)
+    if not agent.has_classifier:
+        sys.exit(f"error: {args.checkpoint} holds a {state['network']['class']} network, which has no classification "
+                 "branch; the search needs one (e.g. a multitask_ddqn.py checkpoint)")
+    net = agent.eval().network
     try:
         search = ExhaustiveSearch(env, net, exhaustive_grid(spec), batch_size=args.batch_size)
     except ValueError as exc:
@@ -119,7 +116,7 @@ def main(argv=None) -> dict:
     found = torch.ones(len(detections), dtype=torch.bool)
     metrics = baseline_metrics(found, iou, boxes, targets, scores, env.iou_threshold, elapsed=elapsed,
                                net_evals_per_image=float(search.evaluations))
-    metrics["train_steps"] = state["frames"]
+    metrics["train_steps"] = (state.get("training") or {}).get("frames", 0)
     rows = {"exhaustive search (classifier)": metrics}
 
     if args.oracle:  # the grid's ceiling: its best box by true IoU, untimed

@@ -28,7 +28,8 @@ from omnidrl.baselines import HOGBaseline, HOGSettings, baseline_metrics, match_
 from omnidrl.data import get_dataset
 from omnidrl.data.dataset import DatasetError
 from omnidrl.evaluation import format_paper_table
-from omnidrl.training import first_images, write_json
+from omnidrl.envs import first_images
+from omnidrl.io import write_json
 
 PLACEHOLDER = (1.0, 0.0, 0.0, 0.5, 1.0)  # the box of an image without a detection (never scored)
 

@@ -4,6 +4,7 @@ updates, Boltzmann exploration (sampling frequencies against softmax), the class
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -16,23 +17,17 @@ from torchrl.data import OneHot
 from torchrl.envs.utils import ExplorationType, RandomPolicy, set_exploration_type
 from torchrl.modules import QValueActor
 
+from torchrl.objectives import DQNLoss, HardUpdate
+
+from omnidrl.agent import Agent, extra_dim
+from omnidrl.augment import FlipHalf
 from omnidrl.camera import UnifiedCamera, look_down_pose
+from omnidrl.config import Config, get_preset
 from omnidrl.envs import NUM_ACTIONS, OmniDetectionEnv
+from omnidrl.io import write_json
 from omnidrl.modules import BoltzmannExploration, DQNNet, MultiTaskNet
 from omnidrl.objectives import ClassificationLoss, ExpertMarginLoss, dqn_loss_with_values, pedestrian_labels
-from omnidrl.training import (
-    get_preset,
-    load_checkpoint,
-    make_actor,
-    make_classifier,
-    make_dqn_loss,
-    make_network,
-    make_start_crops,
-    preset_from_config,
-    replay_view,
-    save_checkpoint,
-    write_json,
-)
+from omnidrl.replay import make_start_crops, replay_view
 
 CHI2_8DOF_P001 = 26.124  # the 99.9 % quantile of the chi-square distribution with 8 degrees of freedom
 
@@ -141,6 +136,28 @@ def batch(env):
 
 def preset(**changes):
     return get_preset("smoke").replace(**changes)
+
+
+def make_network(kind: str, env, cfg):
+    """The recipes' networks for ``env``: "multitask" (multitask_ddqn.py) or "dqn" (ddqn.py)."""
+    return (MultiTaskNet if kind == "multitask" else DQNNet)(cfg.env.crop_size, extra_dim(env))
+
+
+def make_actor(net, env):
+    return Agent(net, env).actor
+
+
+def make_classifier(net):
+    from omnidrl.agent import ClassifierHead
+
+    return TensorDictModule(ClassifierHead(net), in_keys=["pixels"], out_keys=["class_logits"])
+
+
+def make_dqn_loss(actor, cfg):
+    """The recipes' Double-DQN loss and hard target updater (TorchRL copies after interval + 1 steps)."""
+    loss = DQNLoss(actor, loss_function="l2", delay_value=True, double_dqn=True, action_space="one-hot")
+    loss.make_value_estimator(gamma=cfg.loss.gamma)
+    return loss, HardUpdate(loss, value_network_update_interval=max(cfg.loss.target_update - 1, 1))
 
 
 def grads(module: torch.nn.Module) -> list[torch.Tensor | None]:
@@ -298,12 +315,11 @@ def test_start_crops_are_the_envs_start_observations(tmp_path, write_tiny_datase
     # a crop showing a person (painted red on grey) is redder than one that shows none
     red = data["pixels"][:, 0].float().mean((1, 2)) - data["pixels"][:, 1].float().mean((1, 2))
     assert red[cov >= 0.5].mean() > red[cov == 0].mean() + 10
-    assert make_start_crops(ds, preset(cls_start_crops=0)) is None
+    with pytest.raises(ValueError, match="cls_start_crops"):
+        make_start_crops(ds, preset(cls_start_crops=0))
 
 
 def test_flip_half_mirrors_about_half_and_keeps_the_rest():
-    from omnidrl.training import FlipHalf
-
     torch.manual_seed(0)
     n = 2000
     x = torch.randint(0, 256, (n, 3, 5, 7), dtype=torch.uint8)
@@ -320,19 +336,40 @@ def test_flip_half_mirrors_about_half_and_keeps_the_rest():
         FlipHalf(p=1.5)
 
 
-def test_preset_from_config_fields_the_checkpoint_lacks_take_their_default():
-    """A checkpoint written before a preset field existed ran as that field's default does,
-    whatever the named preset says now; stored fields win over both."""
-    import dataclasses
-
-    stored = dataclasses.asdict(get_preset("quick"))
+def test_config_from_an_older_flat_preset_fields_it_lacks_take_their_default():
+    """A checkpoint written before a field existed ran as that field's default does, whatever
+    the named preset says now; stored fields win over both. Older checkpoints stored the
+    preset as one flat dict; the retired field ``exploration="boltzmann"`` is what runs now."""
+    stored = get_preset("quick").flat()
     del stored["cls_flip"]  # quick mirrors start crops now; an older quick run did not
-    stored["lr"] = 1e-3
-    p = preset_from_config({"preset": stored})
-    assert get_preset("quick").cls_flip is True and p.cls_flip is False
-    assert p.lr == 1e-3 and p.crop_mode == get_preset("quick").crop_mode
-    with pytest.raises(ValueError, match="preset"):
-        preset_from_config({})
+    stored.update(lr=1e-3, name="quick", exploration="boltzmann", temperature=[1.0, 0.05])
+    p = Config.from_dict(stored)
+    assert get_preset("quick").classifier.cls_flip is True and p.classifier.cls_flip is False
+    assert p.optim.lr == 1e-3 and p.env.crop_mode == get_preset("quick").env.crop_mode
+    assert p.exploration.temperature == (1.0, 0.05)  # lists (JSON) back to tuples
+    with pytest.raises(ValueError, match="preset name"):
+        Config.from_dict({})
+    with pytest.raises(ValueError, match="exploration"):
+        Config.from_dict({**stored, "exploration": "egreedy"})  # a run this version cannot reproduce
+    # the nested form round-trips exactly
+    cfg = get_preset("quick").replace(lr=3e-4, **{"env.crop_context": 0.25})
+    assert Config.from_dict(cfg.to_dict()) == cfg
+
+
+def test_config_overrides_flat_or_dotted_and_clear_errors():
+    from omnidrl.config import FIELD_SECTION, parse_overrides
+
+    assert parse_overrides(["lr=1e-3", "env.no_undo=true", "guided=0.3,0.01"]) == {
+        "optim.lr": 1e-3, "env.no_undo": True, "expert.guided": (0.3, 0.01)}
+    assert get_preset("smoke").replace(lr=5e-4).optim.lr == get_preset("smoke").replace(**{"optim.lr": 5e-4}).optim.lr == 5e-4
+    assert len(FIELD_SECTION) == sum(len(dataclasses.fields(c)) for c in __import__("omnidrl.config").config.SECTIONS.values())
+    for item, message in (("lr=fast", "lr takes a float"), ("nope=1", "FIELD=VALUE"), ("lr", "FIELD=VALUE"),
+                          ("lr=nan", "finite"), ("guided=0.3", "guided takes a tuple"), ("no_undo=maybe", "no_undo takes a bool"),
+                          ("optim.crop_size=64", "FIELD=VALUE")):
+        with pytest.raises(ValueError, match=message):
+            parse_overrides([item])
+    with pytest.raises(ValueError, match="unknown config fields"):
+        get_preset("smoke").replace(crop_sise=3)
 
 
 def test_pedestrian_labels_threshold():
@@ -461,25 +498,29 @@ def test_boltzmann_rejects_bad_arguments():
 
 
 # ---------------------------------------------------------------------- checkpoints
-def test_checkpoint_round_trip(tmp_path):
+def test_checkpoint_round_trip_rebuilds_the_network_from_its_record(tmp_path, env):
+    from omnidrl.checkpoint import load_checkpoint
+
     torch.manual_seed(0)
-    net = DQNNet(48, extra_dim=3)
-    state = {"network": net.state_dict(), "config": {"recipe": "ddqn", "preset": {"crop_size": 48}}, "frames": 48, "updates": 6}
+    net = DQNNet(48, extra_dim(env), hidden=64)
+    assert net.init_args == {"crop_size": 48, "extra_dim": extra_dim(env), "num_actions": 9, "hidden": 64}
     path = tmp_path / "run" / "checkpoint.pt"
-    save_checkpoint(path, state)
-    loaded = load_checkpoint(path)
-    assert loaded["frames"] == 48 and loaded["config"] == state["config"]
-    other = DQNNet(48, extra_dim=3)
-    other.load_state_dict(loaded["network"])
-    x = pixels(2)
+    Agent(net, env).save(path, config=get_preset("smoke"), run={"recipe": "ddqn", "env": "omni"}, training={"frames": 48})
+    state = load_checkpoint(path)
+    assert state["network"]["class"] == "omnidrl.modules.networks:DQNNet" and state["network"]["file"] is None
+    assert state["training"]["frames"] == 48 and Config.from_dict(state["config"]) == get_preset("smoke")
+    agent, _ = Agent.load(path, env)
+    assert type(agent.network) is DQNNet and agent.network.init_args["hidden"] == 64 and not agent.has_classifier
+    td = env.reset()
     with torch.no_grad():
-        torch.testing.assert_close(other(x, torch.zeros(2, 3)), net(x, torch.zeros(2, 3)))
+        torch.testing.assert_close(agent.actor(td.clone())["action_value"], Agent(net, env).actor(td.clone())["action_value"])
     assert os.listdir(path.parent) == ["checkpoint.pt"]  # no temporary file left
 
 
-def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
+def test_checkpoint_write_is_atomic(tmp_path, monkeypatch, env):
     path = tmp_path / "checkpoint.pt"
-    save_checkpoint(path, {"network": {}, "config": {}, "frames": 1})
+    agent = Agent(DQNNet(48, extra_dim(env)), env)
+    agent.save(path, config=get_preset("smoke"), run={})
     before = path.read_bytes()
 
     def crash(obj, f, *args, **kwargs):
@@ -489,22 +530,115 @@ def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
 
     monkeypatch.setattr(torch, "save", crash)
     with pytest.raises(OSError, match="disk full"):
-        save_checkpoint(path, {"network": {}, "config": {}, "frames": 2})
+        agent.save(path, config=get_preset("smoke"), run={})
     assert path.read_bytes() == before
     assert os.listdir(tmp_path) == ["checkpoint.pt"]
 
 
-def test_bad_checkpoints_raise_clear_errors(tmp_path):
+def test_bad_checkpoints_raise_clear_errors(tmp_path, env):
+    from omnidrl.checkpoint import CheckpointError, load_checkpoint
+
     with pytest.raises(FileNotFoundError, match="missing.pt"):
         load_checkpoint(tmp_path / "missing.pt")
     garbage = tmp_path / "garbage.pt"
     garbage.write_bytes(b"not a checkpoint at all")
-    with pytest.raises(ValueError, match="garbage.pt"):
+    with pytest.raises(CheckpointError, match="garbage.pt.*not a readable checkpoint"):
         load_checkpoint(garbage)
     foreign = tmp_path / "foreign.pt"
     torch.save({"state_dict": {}}, foreign)
-    with pytest.raises(ValueError, match="foreign.pt.*network"):
+    with pytest.raises(CheckpointError, match="foreign.pt.*not an OmniDRL checkpoint"):
         load_checkpoint(foreign)
+    # weights that do not fit the class the checkpoint names, and a network for another observation
+    path = tmp_path / "ckpt.pt"
+    Agent(DQNNet(48, extra_dim(env)), env).save(path, config=get_preset("smoke"), run={})
+    state = torch.load(path, weights_only=True)
+    state["network"]["kwargs"]["hidden"] = 32
+    torch.save(state, path)
+    with pytest.raises(CheckpointError, match="ckpt.pt: its weights do not fit omnidrl.modules.networks:DQNNet"):
+        Agent.load(path, env)
+    state["network"]["kwargs"].update(hidden=512, extra_dim=3)
+    state["network"]["state_dict"] = DQNNet(48, 3).state_dict()
+    torch.save(state, path)
+    with pytest.raises(CheckpointError, match="does not fit this environment's observation"):
+        Agent.load(path, env)
+
+
+class _Payload:
+    """Unpickling this calls ``open(marker, "w")``: a stand-in for code a crafted file would run."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_a_pickle_payload_is_refused_unread(tmp_path, env):
+    """A checkpoint that looks normal but carries an object whose unpickling runs code: refused,
+    and the code never runs (the marker file does not appear)."""
+    from omnidrl.checkpoint import CheckpointError, load_checkpoint
+
+    path, marker = tmp_path / "checkpoint.pt", tmp_path / "marker"
+    Agent(DQNNet(48, extra_dim(env)), env).save(path, config=get_preset("smoke"), run={"env": "omni"})
+    state = torch.load(path, weights_only=True)
+    state["run"]["note"] = _Payload(marker)
+    torch.save(state, path)
+    with pytest.raises(CheckpointError, match="refused: not a weights-only checkpoint"):
+        load_checkpoint(path)
+    with pytest.raises(CheckpointError):
+        Agent.load(path, env)
+    assert not marker.exists()
+    torch.load(path, weights_only=False)  # the payload is real: unpickled without weights_only it runs
+    assert marker.exists()
+
+
+def test_network_classes_only_from_omnidrl_or_trusted_files(tmp_path, env, monkeypatch):
+    from omnidrl.checkpoint import CheckpointError, build_network, network_spec
+
+    spec = network_spec(DQNNet(48, 5))
+    assert isinstance(build_network(spec), DQNNet)
+    for bad, message in (({**spec, "class": "os:system"}, "neither in omnidrl nor in a file"),
+                         ({**spec, "class": "omnidrl.checkpoint:load_checkpoint"}, "not a torch.nn.Module class"),
+                         ({**spec, "kwargs": {"crop_size": 48, "nope": 1}}, "failed"),
+                         ({"class": "x"}, "no class and kwargs")):
+        with pytest.raises(CheckpointError, match=message):
+            build_network(bad)
+    # a network defined in a file: imported only from a trusted folder (the module body runs there, so it must be trusted)
+    code = tmp_path / "code" / "mynet.py"
+    code.parent.mkdir()
+    code.write_text("from omnidrl.modules import DQNNet\nclass Wider(DQNNet):\n    pass\n")
+    file_spec = {"class": "mynet:Wider", "file": str(code), "kwargs": {"crop_size": 48, "extra_dim": 5}}
+    monkeypatch.delenv("OMNIDRL_TRUSTED_CODE", raising=False)
+    with pytest.raises(CheckpointError, match="outside the folders trusted"):
+        build_network(file_spec)
+    monkeypatch.setenv("OMNIDRL_TRUSTED_CODE", str(code.parent))
+    net = build_network(file_spec)
+    assert type(net).__name__ == "Wider" and isinstance(net, DQNNet)
+    with pytest.raises(CheckpointError, match="does not record"):
+        network_spec(torch.nn.Linear(2, 2))
+
+
+def test_version_1_checkpoints_still_load(tmp_path, env):
+    """A checkpoint of the recipes before this layout (a flat dict, NumPy RNG state) loads weights-only."""
+    import random
+
+    import numpy as np
+
+    from omnidrl.checkpoint import load_checkpoint
+
+    net = MultiTaskNet(48, extra_dim(env))
+    legacy = {"network": net.state_dict(), "frames": 96, "updates": 10, "elapsed": 3.0, "curve": [],
+              "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()},
+              "config": {"recipe": "multitask_ddqn", "network": "multitask", "env": "omni", "data": "synth-921", "seed": 0,
+                         "preset": {**get_preset("smoke").flat(), "name": "smoke", "exploration": "boltzmann"}},
+              "observation": {"crop_size": 48, "extra_dim": extra_dim(env)}}
+    path = tmp_path / "old.pt"
+    torch.save(legacy, path)
+    state = load_checkpoint(path)
+    assert state["upgraded_from"] == 1 and state["run"]["data"] == "synth-921" and state["training"]["frames"] == 96
+    agent, _ = Agent.load(path, env)
+    assert agent.has_classifier
+    torch.testing.assert_close(agent.network.state_dict()["q_head.0.weight"], net.state_dict()["q_head.0.weight"])
 
 
 def test_write_json_atomic_and_nan_as_null(tmp_path):

@@ -33,7 +33,10 @@ from omnidrl.baselines import (
 from omnidrl.camera import UnifiedCamera, look_down_pose
 from omnidrl.data.unwarp import Unwarper
 from omnidrl.geometry import box_iou, box_outline
-from omnidrl.training import get_preset, make_env, make_network, save_checkpoint
+from omnidrl.agent import Agent, extra_dim
+from omnidrl.config import get_preset
+from omnidrl.envs import make_env
+from omnidrl.modules import DQNNet, MultiTaskNet
 
 HEIGHT = 1.3  # the viewpoint above the floor, metres
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
@@ -282,7 +285,7 @@ def test_exhaustive_search_with_a_small_network(tiny, one_thread):
     preset = get_preset("smoke")
     env = make_env(test_set, preset, kind="omni", mode="eval", num_envs=1)
     torch.manual_seed(0)
-    net = make_network("multitask", env, preset).eval()
+    net = MultiTaskNet(preset.env.crop_size, extra_dim(env)).eval()
     grid = exhaustive_grid(GridSpec(rho=(1.0, 3.0), rho_ratio=1.5, sizes=((0.5, 1.7),), beta_step=1.0))
     search = ExhaustiveSearch(env, net, grid, batch_size=16)
     assert search.evaluations == int(env.valid_boxes(grid.float()).sum()) > 0
@@ -355,9 +358,9 @@ def test_exhaustive_recipe_smoke(tiny, tmp_path, capsys, one_thread):
     root, test_set = tiny
     preset = get_preset("smoke")
     env = make_env(test_set, preset, kind="omni", mode="eval", num_envs=1)
-    net = make_network("multitask", env, preset)
-    config = {"recipe": "multitask_ddqn", "network": "multitask", "env": "omni", "data": str(root), "preset": preset.__dict__}
-    save_checkpoint(tmp_path / "mt" / "checkpoint.pt", {"network": net.state_dict(), "config": config, "frames": 96})
+    run = {"recipe": "multitask_ddqn", "env": "omni", "data": str(root), "seed": 0}
+    Agent(MultiTaskNet(preset.env.crop_size, extra_dim(env)), env).save(tmp_path / "mt" / "checkpoint.pt", config=preset, run=run,
+                                                                         training={"frames": 96})
     exhaustive = load_recipe("exhaustive")
     grid = ["--rho-min", "1.5", "--rho-max", "2.5", "--rho-ratio", "1.3", "--beta-step", "1.0", "--sizes", "0.6x1.7"]
     metrics = exhaustive.main(["--checkpoint", str(tmp_path / "mt" / "checkpoint.pt"), "--images", "2", *grid, "--oracle",
@@ -371,8 +374,7 @@ def test_exhaustive_recipe_smoke(tiny, tmp_path, capsys, one_thread):
     assert "| exhaustive search (classifier) |" in out and "| grid ceiling (true IoU) |" in out
     with pytest.raises(SystemExit, match="checkpoint not found"):
         exhaustive.main(["--checkpoint", str(tmp_path / "none.pt")])
-    dqn = {"network": make_network("dqn", env, preset).state_dict(), "config": {**config, "network": "dqn"}, "frames": 0}
-    save_checkpoint(tmp_path / "dqn" / "checkpoint.pt", dqn)
+    Agent(DQNNet(preset.env.crop_size, extra_dim(env)), env).save(tmp_path / "dqn" / "checkpoint.pt", config=preset, run=run)
     with pytest.raises(SystemExit, match="classification branch"):
         exhaustive.main(["--checkpoint", str(tmp_path / "dqn" / "checkpoint.pt")])
     with pytest.raises(SystemExit, match="error: --data"):

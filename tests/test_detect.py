@@ -18,7 +18,9 @@ from omnidrl.envs import NUM_ACTIONS, TRIGGER, OmniDetectionEnv
 from omnidrl.envs.oracle import GreedyIoUPolicy
 from omnidrl.evaluation import average_precision, match_detections, multi_person_metrics
 from omnidrl.geometry import box_iou, box_mask, box_outline
-from omnidrl.training import get_preset, make_network, save_checkpoint
+from omnidrl.agent import Agent, extra_dim
+from omnidrl.config import get_preset
+from omnidrl.modules import DQNNet, MultiTaskNet
 
 REPO = Path(__file__).resolve().parents[1]
 SIZE = 128
@@ -215,21 +217,21 @@ def workspace(cam, tmp_path_factory):
         cv2.imwrite(str(frames / f"{k}.png"), cv2.cvtColor(painted(cam, PEOPLE[: k + 1]).permute(1, 2, 0).numpy(), cv2.COLOR_RGB2BGR))
     preset = get_preset("smoke")
     probe = OmniDetectionEnv(cam, torch.zeros(1, 3, SIZE, SIZE, dtype=torch.uint8), torch.zeros(1, 1, 5),
-                             torch.zeros(1, 1, dtype=torch.bool), crop_size=preset.crop_size,
-                             history_length=preset.history_length, box_features=preset.box_features)
+                             torch.zeros(1, 1, dtype=torch.bool), crop_size=preset.env.crop_size,
+                             history_length=preset.env.history_length, box_features=preset.env.box_features)
     for network, env in (("multitask", "omni"), ("dqn", "omni"), ("multitask", "image")):
         torch.manual_seed(0)
-        net = make_network(network, probe, preset)
-        config = {"recipe": "test", "network": network, "env": env, "data": "none", "seed": 0, "preset": preset.__dict__}
-        save_checkpoint(root / f"{network}-{env}.pt", {"network": net.state_dict(), "config": config, "frames": 0})
+        net = (MultiTaskNet if network == "multitask" else DQNNet)(preset.env.crop_size, extra_dim(probe))
+        run = {"recipe": "test", "env": env, "data": "none", "seed": 0}
+        Agent(net, probe).save(root / f"{network}-{env}.pt", config=preset, run=run)
     return root
 
 
 def test_detector_keeps_the_checkpoints_episode_rules(workspace, cam):
     """A checkpoint trained with the no-undo rule and crop context is searched with both."""
-    state = torch.load(workspace / "multitask-omni.pt", weights_only=False)
-    state["config"] = {**state["config"], "preset": {**state["config"]["preset"], "no_undo": True, "crop_context": 0.1}}
-    save_checkpoint(workspace / "rules.pt", state)
+    state = torch.load(workspace / "multitask-omni.pt", weights_only=True)
+    state["config"]["env"].update(no_undo=True, crop_context=0.1)
+    torch.save(state, workspace / "rules.pt")
     detector = Detector.from_checkpoint(workspace / "rules.pt", cam)
     env = detector._env(torch.zeros(1, 3, SIZE, SIZE, dtype=torch.uint8))
     assert env.no_undo and env.crop_context == 0.1

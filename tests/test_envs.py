@@ -320,7 +320,7 @@ def test_no_undo_move_refused_by_bounds_is_not_a_last_move(cam):
 
 def test_greedy_oracle_and_q_actor_respect_the_action_mask(cam):
     """Both never pick a forbidden move, even where it is their best."""
-    from omnidrl.training import get_preset, make_actor
+    from omnidrl.agent import Agent
 
     # on the person, beta+ overshoots: the oracle's best move is then back (beta-), which no_undo forbids
     picks = {}
@@ -337,7 +337,7 @@ def test_greedy_oracle_and_q_actor_respect_the_action_mask(cam):
         def forward(self, pixels):
             return q.expand(pixels.shape[0], -1)
 
-    actor = make_actor(FixedQ(), env)
+    actor = Agent(FixedQ(), env).actor
     out = actor(td.clone())
     assert out["action"][0].argmax() == TRIGGER
     assert out["action_value"][0, 3] < -1e30  # what Boltzmann and the Double-DQN target then see

@@ -103,8 +103,8 @@ def check_metrics(path: Path, train_steps: int) -> dict:
 
 def check_training_run(out: Path, frames: int) -> dict:
     assert (out / "checkpoint.pt").is_file() and (out / "metrics.json").is_file()
-    state = torch.load(out / "checkpoint.pt", map_location="cpu", weights_only=False)
-    assert state["frames"] == frames
+    state = torch.load(out / "checkpoint.pt", map_location="cpu", weights_only=True)  # tensors and plain data only
+    assert state["training"]["frames"] == frames
     assert not [p.name for p in out.iterdir() if p.name.endswith(".tmp")]  # atomic writes left nothing behind
     check_metrics(out / "metrics.json", frames)
     return state
@@ -126,12 +126,13 @@ def start_dependents(runs) -> None:
 def test_multitask_smoke(runs):
     start_dependents(runs)  # checks the run's checkpoint and metrics.json
     state = runs.first_state
-    assert state["config"]["network"] == "multitask" and state["updates"] > 0
-    assert any(k.startswith("cls_") for k in state["network"])  # the classification branch is trained too
-    # --set reached the preset, and the checkpoint records it
-    assert state["config"]["preset"]["cls_start_crops"] == 12 and state["config"]["preset"]["expert_trigger_iou"] == 0.75
-    assert state["config"]["preset"]["cls_flip"] is True and state["config"]["preset"]["no_undo"] is True
-    assert state["config"]["preset"]["reward_iou"] == 0.7
+    assert state["network"]["class"] == "omnidrl.modules.networks:MultiTaskNet" and state["training"]["updates"] > 0
+    assert any(k.startswith("cls_") for k in state["network"]["state_dict"])  # the classification branch is trained too
+    # --set reached the config, and the checkpoint records it
+    config = state["config"]
+    assert config["classifier"]["cls_start_crops"] == 12 and config["expert"]["expert_trigger_iou"] == 0.75
+    assert config["classifier"]["cls_flip"] is True and config["env"]["no_undo"] is True
+    assert config["env"]["reward_iou"] == 0.7
 
 
 def test_bad_preset_override_is_one_clear_error(runs):
@@ -149,10 +150,13 @@ def test_bad_preset_override_is_one_clear_error(runs):
 def test_multitask_resume(runs):
     start_dependents(runs)
     first = runs.first_state
-    assert first["frames"] == 48
+    assert first["training"]["frames"] == 48
     res = runs.ok("resume")
     second = check_training_run(runs.base / "multitask", 96)
-    assert second["updates"] > first["updates"]
+    assert second["training"]["updates"] > first["training"]["updates"]
+    # the first run's recording is kept; the resumed run records into a second segment
+    assert (runs.base / "multitask" / "recording.rrd").stat().st_size > 0
+    assert (runs.base / "multitask" / "recording-2.rrd").is_file()
     # the progress bar of the resumed run starts at frame 48 of 96: it collected only the missing 48 frames
     counts = [int(m) for m in re.findall(r"\b(\d+)/96\b", res.stderr)]
     assert counts and counts[0] == 48 and counts[-1] == 96, res.stderr[-2000:]
@@ -166,20 +170,20 @@ def test_multitask_resume(runs):
 def test_ddqn_smoke(runs):
     runs.ok("ddqn")
     state = check_training_run(runs.base / "ddqn", 16)
-    assert state["config"]["network"] == "dqn"
-    assert not any(k.startswith("cls_") for k in state["network"])  # no classification branch
+    assert state["network"]["class"] == "omnidrl.modules.networks:DQNNet"
+    assert not any(k.startswith("cls_") for k in state["network"]["state_dict"])  # no classification branch
 
 
 def test_caicedo_smoke(runs):
     runs.ok("caicedo")
     state = check_training_run(runs.base / "caicedo", 16)
-    assert state["config"]["env"] == "image"
+    assert state["run"]["env"] == "image"
 
 
 def test_caicedo_unwarp_smoke(runs):
     runs.ok("caicedo_unwarp")
     state = check_training_run(runs.base / "caicedo_unwarp", 16)
-    assert state["config"]["env"] == "panorama"
+    assert state["run"]["env"] == "panorama"
 
 
 def test_evaluate_checkpoint(runs):

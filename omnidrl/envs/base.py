@@ -58,7 +58,7 @@ from torch import Tensor
 from torchrl.data import Bounded, Categorical, Composite, OneHot, Unbounded
 from torchrl.envs import EnvBase
 
-__all__ = ["BoxSearchEnv", "NUM_ACTIONS", "TRIGGER", "crop_rectangles", "sample_grid"]
+__all__ = ["BoxSearchEnv", "CROP_BACKENDS", "NUM_ACTIONS", "TRIGGER", "crop_rectangles", "sample_grid"]
 
 NUM_ACTIONS = 9
 TRIGGER = 8
@@ -103,6 +103,8 @@ class BoxSearchEnv(EnvBase):
             still judges a detection and marks a person found.
         continue_after_trigger: inhibition of return (see the module docstring).
         no_undo: forbid reversing the last move (see the module docstring).
+        crop_backend: how crops are resampled: ``"kornia"`` (kornia's ``remap``) or
+            ``"torch"`` (``grid_sample``); the two give the same numbers (see :func:`sample_grid`).
         device, seed: where tensors live; the seed of the env's own generator.
     """
 
@@ -129,6 +131,7 @@ class BoxSearchEnv(EnvBase):
         max_steps: int = 100,
         continue_after_trigger: bool = False,
         no_undo: bool = False,
+        crop_backend: str = "kornia",
         positive_start_prob: float = 0.75,
         positive_start_coverage: float = 0.3,
         device: torch.device | str = "cpu",
@@ -149,6 +152,7 @@ class BoxSearchEnv(EnvBase):
             raise ValueError(f"iou_threshold must be in (0, 1], got {iou_threshold}")
         if reward_iou is not None and not 0 < reward_iou <= 1:
             raise ValueError(f"reward_iou must be in (0, 1] or None, got {reward_iou}")
+        _check_backend(crop_backend)
         if max_steps < 1 or history_length < 0:
             raise ValueError(f"max_steps must be >= 1 and history_length >= 0, got {max_steps}, {history_length}")
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
@@ -168,6 +172,7 @@ class BoxSearchEnv(EnvBase):
         self.max_steps = max_steps
         self.continue_after_trigger = continue_after_trigger
         self.no_undo = bool(no_undo)
+        self.crop_backend = crop_backend
         if not 0 <= positive_start_prob <= 1 or not 0 < positive_start_coverage <= 1:
             raise ValueError(f"positive_start_prob must be in [0, 1] and positive_start_coverage in (0, 1], got {positive_start_prob}, {positive_start_coverage}")
         self.positive_start_prob = positive_start_prob
@@ -535,35 +540,53 @@ class BoxSearchEnv(EnvBase):
         return out
 
 
-def sample_grid(images: Tensor, grid: Tensor, slots: Tensor | None = None) -> Tensor:
+CROP_BACKENDS = ("kornia", "torch")
+
+
+def _check_backend(backend: str) -> None:
+    if backend not in CROP_BACKENDS:
+        raise ValueError(f"crop_backend must be one of {CROP_BACKENDS}, got {backend!r}")
+
+
+def _remap(images: Tensor, grid: Tensor, backend: str) -> Tensor:
+    """Bilinear samples of ``images`` (n, C, H, W) at normalised ``grid`` (n, h, w, 2), zeros outside."""
+    if backend == "kornia":
+        from kornia.geometry.transform import remap
+
+        return remap(images, grid[..., 0], grid[..., 1], mode="bilinear", padding_mode="zeros", align_corners=True,
+                     normalized_coordinates=True)
+    return torch.nn.functional.grid_sample(images, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+
+
+def sample_grid(images: Tensor, grid: Tensor, slots: Tensor | None = None, backend: str = "kornia") -> Tensor:
     """Bilinear samples (n, C, h, w) of ``images`` at the normalised ``grid`` (n, h, w, 2)
-    (``grid_sample``'s convention, ``align_corners=True``, zeros outside).
+    (``grid_sample``'s convention, ``align_corners=True``, zeros outside), by kornia's
+    ``remap`` (``backend="kornia"``) or torch's ``grid_sample`` (``"torch"``), which give the
+    same numbers (kornia's remap of a normalised grid is a grid_sample).
 
     Without ``slots``, ``images`` is (n, C, H, W), one per grid. With ``slots`` (n,), grid
     ``i`` samples ``images[slots[i]]``: one call per slot on a view, because gathering the
     slots' images into a batch would copy every one of them (4.9 MB for a 640×640 image)
     to read a few thousand pixels.
     """
-    kw = dict(mode="bilinear", padding_mode="zeros", align_corners=True)
+    _check_backend(backend)
     if slots is None:
-        return torch.nn.functional.grid_sample(images, grid, **kw)
+        return _remap(images, grid, backend)
     if slots.numel() == 0:
         return images.new_zeros(0, images.shape[1], *grid.shape[1:3])
-    return torch.cat(
-        [torch.nn.functional.grid_sample(images[s : s + 1], grid[i : i + 1], **kw) for i, s in enumerate(slots.tolist())]
-    )
+    return torch.cat([_remap(images[s : s + 1], grid[i : i + 1], backend) for i, s in enumerate(slots.tolist())])
 
 
-def crop_rectangles(images: Tensor, rects: Tensor, size: int, slots: Tensor | None = None) -> Tensor:
+def crop_rectangles(images: Tensor, rects: Tensor, size: int, slots: Tensor | None = None, backend: str = "kornia") -> Tensor:
     """Bilinear crops (N, C, size, size) of the pixel rectangles ``rects`` (N, 4) = (u0, v0, u1, v1)
     (of ``images[slots]`` when ``slots`` is given, see :func:`sample_grid`).
 
     The rectangle's corner pixel centres map to the crop's corner pixel centres
     (``align_corners=True``), which is what ``kornia.geometry.transform.crop_and_resize``
     gives for an axis-aligned quadrilateral (the tests compare the two); samples outside
-    the image are 0. The sampling grid is separable, so it is built directly rather than
-    by kornia's general perspective warp, which costs more than the sampling itself at
-    these sizes.
+    the image are 0. The sampling grid is separable, so it is built directly and resampled
+    by :func:`sample_grid` (kornia's ``remap`` by default) rather than by kornia's general
+    perspective warp, which costs 7–12 times more at these sizes (``bench/env.py``).
     """
     n, (h, w) = rects.shape[0], images.shape[-2:]
     t = torch.linspace(0.0, 1.0, size, device=images.device, dtype=images.dtype)
@@ -572,7 +595,7 @@ def crop_rectangles(images: Tensor, rects: Tensor, size: int, slots: Tensor | No
     v = rects[:, 1:2] + t * (rects[:, 3:4] - rects[:, 1:2])
     gx = (2 * u / max(w - 1, 1) - 1)[:, None, :].expand(n, size, size)
     gy = (2 * v / max(h - 1, 1) - 1)[:, :, None].expand(n, size, size)
-    return sample_grid(images, torch.stack((gx, gy), -1), slots)
+    return sample_grid(images, torch.stack((gx, gy), -1), slots, backend)
 
 
 def evenly_spaced_angles(k: int, offset: float = 0.0) -> Tensor:

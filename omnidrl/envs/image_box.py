@@ -220,7 +220,7 @@ class ImageBoxEnv(BoxSearchEnv):
         u0, v0 = (x - w / 2).clamp_min(0), (y - h / 2).clamp_min(0)
         u1, v1 = (x + w / 2).clamp_max(self.image_width - 1), (y + h / 2).clamp_max(self.image_height - 1)
         rects = torch.stack((u0, v0, u1, v1), -1)
-        return crop_rectangles(images, rects, self.crop_size, slots), rects
+        return crop_rectangles(images, rects, self.crop_size, slots, self.crop_backend), rects
 
     def normalise_box(self, box: Tensor) -> Tensor:
         W, H = self.image_width, self.image_height

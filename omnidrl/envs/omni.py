@@ -23,8 +23,8 @@ move that would leave a corner unimaged by the camera, or make the box wider tha
 Observation ``pixels``: with ``crop_mode="enclosing"`` (the paper's I(·)) the axis-aligned
 rectangle enclosing the box's distorted outline, resized to S×S bilinearly
 (:func:`~omnidrl.envs.base.crop_rectangles`, equal to kornia's ``crop_and_resize`` of that
-rectangle); with ``crop_mode="rectified"`` the box's 3D rectangle sampled on an
-S×S lattice through the camera model (``grid_sample``), upright as seen from the axis.
+rectangle, resampled by kornia's ``remap``); with ``crop_mode="rectified"`` the box's 3D rectangle sampled on an
+S×S lattice through the camera model (kornia's ``remap``), upright as seen from the axis.
 ``crop_context`` c widens either crop by c of its extent on every side (the rectangle's
 width and height in pixels, or the 3D rectangle's w and h), as R-CNN and Caicedo &
 Lazebnik pad their crops, so the agent sees whether its box cuts the person; the box's
@@ -246,7 +246,7 @@ class OmniDetectionEnv(BoxSearchEnv):
             if c:
                 du, dv = c * (u1 - u0), c * (v1 - v0)
                 u0, u1, v0, v1 = u0 - du, u1 + du, v0 - dv, v1 + dv
-            return crop_rectangles(images, torch.stack((u0, v0, u1, v1), -1), s, slots), bounds
+            return crop_rectangles(images, torch.stack((u0, v0, u1, v1), -1), s, slots, self.crop_backend), bounds
         # rectified: rows from the top edge down, columns from the β+ side (viewer's left) to β−
         corners = box_corners(box)  # (N, 4, 3): x1, x2, x3, x4
         t = torch.linspace(-c, 1 + c, s, device=box.device)
@@ -262,7 +262,7 @@ class OmniDetectionEnv(BoxSearchEnv):
         grid = torch.stack(
             (2 * pix[..., 0] / (self.camera.width - 1) - 1, 2 * pix[..., 1] / (self.camera.height - 1) - 1), dim=-1
         )
-        return sample_grid(images, grid, slots), bounds
+        return sample_grid(images, grid, slots, self.crop_backend), bounds
 
     def normalise_box(self, box: Tensor) -> Tensor:
         norm = lambda x, b: 2 * (x - b[0]) / (b[1] - b[0]) - 1  # noqa: E731

@@ -1,6 +1,6 @@
 """Networks and exploration modules."""
 
 from .exploration import BoltzmannExploration, GuidedExploration
-from .networks import ClassifierHead, DQNNet, MultiTaskNet
+from .networks import ClassifierHead, DQNNet, MultiTaskNet, QNetwork, check_pixels
 
-__all__ = ["BoltzmannExploration", "GuidedExploration", "ClassifierHead", "DQNNet", "MultiTaskNet"]
+__all__ = ["BoltzmannExploration", "GuidedExploration", "ClassifierHead", "DQNNet", "MultiTaskNet", "QNetwork", "check_pixels"]

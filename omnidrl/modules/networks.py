@@ -28,7 +28,9 @@ from typing import Sequence
 import torch
 from torch import Tensor, nn
 
-__all__ = ["DQNNet", "MultiTaskNet", "ClassifierHead"]
+from ..checkpoint import RecordsArgs
+
+__all__ = ["QNetwork", "DQNNet", "MultiTaskNet", "ClassifierHead", "check_pixels"]
 
 
 def _conv(cin: int, cout: int, k: int, s: int, pad: int = 0) -> list[nn.Module]:
@@ -43,7 +45,7 @@ def _branch() -> nn.Sequential:
     return nn.Sequential(*_conv(64, 32, 3, 1, 1), *_conv(32, 32, 3, 1, 1), nn.Flatten())
 
 
-def _check_pixels(pixels: Tensor, size: int) -> Tensor:
+def check_pixels(pixels: Tensor, size: int) -> Tensor:
     """Pixels (..., 3, S, S) as a float batch (n, 3, S, S) in [0, 1], channels-last (the
     layout oneDNN's convolutions run fastest in, like the networks' weights)."""
     if pixels.ndim < 4 or pixels.shape[-3:] != (3, size, size):
@@ -59,7 +61,17 @@ def _join(features: Tensor, extras: Sequence[Tensor], lead: torch.Size) -> Tenso
     return torch.cat([features, *flat], dim=-1)
 
 
-class _Base(nn.Module):
+class QNetwork(RecordsArgs, nn.Module):
+    """Base class of Q-networks that checkpoints can rebuild.
+
+    A subclass's ``forward(pixels, *extras)`` maps crops (..., 3, S, S) and the
+    observation's extra inputs to Q-values (..., 9); one that also defines
+    ``classify(pixels)`` → logits (..., 2) (none, pedestrian) has a classification branch,
+    which :class:`omnidrl.agent.Agent` then uses to pick starts. The constructor's
+    arguments (plain data) are recorded (:class:`omnidrl.checkpoint.RecordsArgs`), so a
+    checkpoint names the class and its arguments and any reader rebuilds the network.
+    """
+
     def __init__(self, crop_size: int, extra_dim: int) -> None:
         super().__init__()
         if crop_size < 36:
@@ -77,7 +89,7 @@ class _Base(nn.Module):
         return x.shape[-1]
 
 
-class DQNNet(_Base):
+class DQNNet(QNetwork):
     """The DQN-only network: 5 conv + 2 FC → 9 Q-values.
 
     ``forward(pixels, *extras)``: pixels (..., 3, S, S), extras (..., k_i) with
@@ -94,12 +106,12 @@ class DQNNet(_Base):
 
     def forward(self, pixels: Tensor, *extras: Tensor) -> Tensor:
         lead = pixels.shape[:-3]
-        x = _check_pixels(pixels, self.crop_size)
+        x = check_pixels(pixels, self.crop_size)
         x = _join(self.branch(self.trunk(x)), extras, lead)
         return self.head(x).reshape(*lead, -1)
 
 
-class MultiTaskNet(_Base):
+class MultiTaskNet(QNetwork):
     """The multi-task network: 3 shared conv; DQN branch (2 conv + 2 FC → 9 Q-values);
     classification branch (2 conv + 2 FC → 2 logits: none, pedestrian).
 
@@ -119,13 +131,13 @@ class MultiTaskNet(_Base):
 
     def forward(self, pixels: Tensor, *extras: Tensor) -> Tensor:
         lead = pixels.shape[:-3]
-        x = _check_pixels(pixels, self.crop_size)
+        x = check_pixels(pixels, self.crop_size)
         x = _join(self.q_branch(self.trunk(x)), extras, lead)
         return self.q_head(x).reshape(*lead, -1)
 
     def classify(self, pixels: Tensor) -> Tensor:
         lead = pixels.shape[:-3]
-        x = _check_pixels(pixels, self.crop_size)
+        x = check_pixels(pixels, self.crop_size)
         return self.cls_head(self.cls_branch(self.trunk(x))).reshape(*lead, 2)
 
 

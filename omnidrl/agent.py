@@ -1,0 +1,154 @@
+"""The agent: a Q-network, its greedy TorchRL actor and, when it has one, its classifier.
+
+Any ``torch.nn.Module`` whose ``forward(pixels, *extras)`` gives Q-values (..., 9) can be
+the network (see :class:`omnidrl.modules.QNetwork`); one with a ``classify(pixels)``
+method → logits (..., 2) also has a pedestrian classifier, which the test protocol and the
+detector use to choose where to start. What the agent has is read off the network, never
+off a name.
+
+:meth:`Agent.save` writes the network and whatever else a run records into a checkpoint
+(:mod:`omnidrl.checkpoint`); :meth:`Agent.load` rebuilds it from one for an environment,
+whichever recipe trained it.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Callable
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule
+from torch import Tensor
+from torchrl.modules import QValueActor
+
+from .checkpoint import CheckpointError, build_network, load_checkpoint, save_checkpoint
+from .config import Config
+from .envs.base import BoxSearchEnv
+
+__all__ = ["Agent", "observation_keys", "extra_dim", "ClassifierHead"]
+
+
+def observation_keys(env: BoxSearchEnv) -> list[str]:
+    """The observation entries a network reads: the crop, then the optional extras."""
+    keys = ["pixels"]
+    if env.history_length:
+        keys.append("action_history")
+    if env.use_box_features:
+        keys.append("box_features")
+    return keys
+
+
+def extra_dim(env: BoxSearchEnv) -> int:
+    """The width of the extra inputs (action history, box features) of ``env``'s observation."""
+    spec = env.observation_spec
+    return sum(spec[k].shape[-1] for k in observation_keys(env)[1:])
+
+
+class ClassifierHead(torch.nn.Module):
+    """A network's ``classify`` as a module of its own (for a TensorDictModule)."""
+
+    def __init__(self, net: torch.nn.Module) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, pixels: Tensor) -> Tensor:
+        return self.net.classify(pixels)
+
+
+class Agent:
+    """A Q-network acting in a box-search environment.
+
+    Args:
+        network: the Q-network (``forward(pixels, *extras)`` → Q-values (..., 9)).
+        env: the environment it acts in (gives the observation keys, the action spec and
+            whether the no-undo rule's ``action_mask`` applies).
+
+    Attributes:
+        network: the module itself.
+        actor: TorchRL's :class:`~torchrl.modules.QValueActor` over it: writes
+            ``action_value``, the greedy one-hot ``action`` and ``chosen_action_value``;
+            with the env's no-undo rule a forbidden action's value is set to the lowest
+            float, so no argmax, Boltzmann draw or Double-DQN target ever picks it.
+        classifier: a TensorDictModule ``pixels`` → ``class_logits`` when the network has
+            ``classify``, else None.
+    """
+
+    def __init__(self, network: torch.nn.Module, env: BoxSearchEnv) -> None:
+        if not isinstance(network, torch.nn.Module):
+            raise TypeError(f"network must be a torch.nn.Module, got {type(network).__name__}")
+        self.network = network
+        self.in_keys = observation_keys(env)
+        module = TensorDictModule(network, in_keys=self.in_keys, out_keys=["action_value"])
+        self.actor = QValueActor(module, spec=env.action_spec, action_space="one-hot",
+                                 action_mask_key="action_mask" if env.no_undo else None)
+        has_classifier = callable(getattr(network, "classify", None))
+        self.classifier = (TensorDictModule(ClassifierHead(network), in_keys=["pixels"], out_keys=["class_logits"])
+                           if has_classifier else None)
+
+    @property
+    def has_classifier(self) -> bool:
+        return self.classifier is not None
+
+    def scorer(self) -> Callable[[TensorDictBase], Tensor] | None:
+        """P(pedestrian) (N,) of the crops of a TensorDict (the test protocol's start scorer), or None."""
+        if self.classifier is None:
+            return None
+        classifier = self.classifier
+
+        def score(td: TensorDictBase) -> Tensor:
+            logits = classifier(td.select("pixels").copy()).get("class_logits")
+            return torch.softmax(logits, -1)[..., 1]
+
+        return score
+
+    def to(self, device) -> "Agent":
+        self.network.to(device)
+        return self
+
+    def eval(self) -> "Agent":
+        self.network.eval()
+        return self
+
+    # ------------------------------------------------------------------ checkpoints
+    def save(self, path: str | os.PathLike, *, config: Config, run: dict, training: dict | None = None) -> None:
+        """Write a checkpoint of this agent (see :mod:`omnidrl.checkpoint`) atomically."""
+        save_checkpoint(path, network=self.network, config=config.to_dict(), run=run, training=training)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, env: BoxSearchEnv | None = None, *, env_factory: Callable | None = None,
+             device: str | torch.device = "cpu") -> tuple["Agent", dict]:
+        """The agent of a checkpoint, for ``env`` (or for ``env_factory(config)`` when the
+        environment depends on the checkpoint's configuration), and the checkpoint's dict.
+
+        Raises :class:`FileNotFoundError` and :class:`~omnidrl.checkpoint.CheckpointError`
+        (a ``ValueError``) naming ``path`` for anything that cannot be loaded.
+        """
+        state = load_checkpoint(path)
+        config = checkpoint_config(state, path)
+        if env is None:
+            if env_factory is None:
+                raise TypeError("Agent.load needs env or env_factory")
+            env = env_factory(config)
+        network = build_network(state["network"], str(path))
+        try:
+            network.load_state_dict(state["network"]["state_dict"])
+        except (RuntimeError, KeyError, TypeError) as exc:
+            raise CheckpointError(f"{path}: its weights do not fit {state['network']['class']} "
+                                  f"({str(exc).splitlines()[0]})") from None
+        agent = cls(network.to(device), env)
+        try:  # a dry run: the network must read this env's observation
+            with torch.no_grad():
+                agent.actor(env.fake_tensordict()[:1].to(device))
+        except (RuntimeError, ValueError) as exc:
+            raise CheckpointError(f"{path}: its network does not fit this environment's observation "
+                                  f"({str(exc).splitlines()[0]})") from None
+        return agent, state
+
+
+def checkpoint_config(state: dict, path) -> Config:
+    """The :class:`~omnidrl.config.Config` a checkpoint recorded (a :class:`CheckpointError` if invalid)."""
+    try:
+        return Config.from_dict(state["config"])
+    except (KeyError, ValueError) as exc:
+        raise CheckpointError(f"{path}: {exc}") from None

@@ -1,0 +1,94 @@
+"""Environments built from a dataset and a :class:`~omnidrl.config.Config`.
+
+:func:`env_options` is the one mapping from a config to environment arguments: every env
+built for a checkpoint's agent (training, evaluation, detection, benchmarks) takes them, so
+the agent always meets the crop and episode rules it was trained with.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from ..config import Config
+from .base import BoxSearchEnv
+from .image_box import ImageBoxEnv
+from .omni import OmniDetectionEnv
+
+__all__ = ["ENV_KINDS", "env_options", "make_env", "EnvFactory", "first_images"]
+
+ENV_KINDS = ("omni", "image", "panorama")
+
+
+def env_options(config: Config, kind: str = "omni") -> dict[str, Any]:
+    """The environment arguments ``config.env`` fixes: the crop size, the observation's
+    extras, the episode rules, the crops' sampling backend and, for ``kind`` ``"omni"``
+    (:class:`OmniDetectionEnv`), the world-box crop's mode and context."""
+    e = config.env
+    options = dict(crop_size=e.crop_size, history_length=e.history_length, box_features=e.box_features,
+                   max_steps=e.max_steps, no_undo=e.no_undo, reward_iou=e.reward_iou or None, crop_backend=e.crop_backend)
+    if kind == "omni":
+        options.update(crop_mode=e.crop_mode, crop_context=e.crop_context)
+    return options
+
+
+def make_env(dataset, config: Config, *, kind: str = "omni", mode: str = "train", num_envs: int | None = None,
+             device: str | torch.device = "cpu", seed: int = 0, unwarper=None, images: torch.Tensor | None = None) -> BoxSearchEnv:
+    """An environment over ``dataset`` (an :class:`omnidrl.data.OmniDataset`).
+
+    ``kind``: ``"omni"`` (:class:`OmniDetectionEnv`), ``"image"`` (Caicedo on the distorted
+    image, "SotA") or ``"panorama"`` (Caicedo on the unwarped panorama, "SotAU"; needs
+    ``unwarper``). ``images``: the dataset's images if already loaded.
+    """
+    if kind not in ENV_KINDS:
+        raise ValueError(f"kind must be one of {ENV_KINDS}, got {kind!r}")
+    common = dict(num_envs=num_envs or config.env.num_envs, mode=mode, train_start=config.env.train_start, device=device,
+                  seed=seed, **env_options(config, kind))
+    boxes, valid = dataset.boxes()
+    if images is None:
+        images = dataset.load_images()
+    elif images.shape[0] != len(dataset):
+        raise ValueError(f"images holds {images.shape[0]} images but the dataset {len(dataset)}")
+    if kind == "omni":
+        return OmniDetectionEnv(dataset.camera, images, boxes, valid, **common)
+    if kind == "image":
+        return ImageBoxEnv.distorted(dataset.camera, images, boxes, valid, **common)
+    if unwarper is None:
+        raise ValueError("kind='panorama' needs an unwarper")
+    return ImageBoxEnv.panorama(unwarper, images, boxes, valid, **common)
+
+
+@dataclass
+class EnvFactory:
+    """A picklable recipe for an environment: what multi-process collectors need.
+
+    Calling it loads the dataset by name or path (cached datasets load quickly), takes
+    ``split`` and builds the environment with :func:`make_env`.
+    """
+
+    data: str
+    split: str
+    config: Config
+    kind: str = "omni"
+    mode: str = "train"
+    num_envs: int | None = None
+    device: str = "cpu"
+    seed: int = 0
+
+    def __call__(self) -> BoxSearchEnv:
+        from ..data import get_dataset
+        from ..data.unwarp import Unwarper
+
+        dataset = get_dataset(self.data, progress=False).split(self.split)
+        unwarper = Unwarper(dataset.camera) if self.kind == "panorama" else None
+        return make_env(dataset, self.config, kind=self.kind, mode=self.mode, num_envs=self.num_envs,
+                        device=self.device, seed=self.seed, unwarper=unwarper)
+
+
+def first_images(dataset, n: int):
+    """The dataset restricted to its first ``n`` records (all when n <= 0)."""
+    if n <= 0 or n >= len(dataset):
+        return dataset
+    return type(dataset)(dataset.root, dataset.camera, dataset.records[:n], f"{dataset.name}[:{n}]", dataset.meta)

@@ -1,0 +1,364 @@
+"""The training loop, taking every component as an argument.
+
+:class:`Learner` is one optimisation update: TorchRL's Double-DQN loss (with its hard
+target updater) plus, when given, DQfD's expert margin on the same Q-values and the
+classification branch's loss, alternating with the DQN step as in the paper (or summed).
+
+:class:`Trainer` is the loop: collect a batch with TorchRL's ``Collector`` → store it in the
+replay buffer → update from replayed samples (and the buffer's priorities, when it has
+them) → advance the exploration schedules → evaluate periodically → checkpoint; it resumes
+from its own checkpoints. Nothing in it knows which network, buffer, exploration or loss it
+runs: a recipe builds those and hands them over.
+
+:class:`Evaluator` runs the paper's test protocol on (a subset of) the test split.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Mapping
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from tqdm.auto import tqdm
+
+from .agent import Agent
+from .checkpoint import rng_state, set_rng_state
+from .config import Config
+from .envs.base import BoxSearchEnv
+from .envs.factory import first_images, make_env
+from .evaluation import evaluate
+from .objectives import dqn_loss_with_values
+from .replay import replay_view
+
+__all__ = ["Learner", "Trainer", "Evaluator", "log_collected", "terminate_as_interrupt"]
+
+
+class Learner:
+    """One update of the agent's losses (see the module docstring).
+
+    Args:
+        dqn_loss: TorchRL's :class:`~torchrl.objectives.DQNLoss` (Double DQN, delayed target).
+        target_updater: its target updater (e.g. :class:`~torchrl.objectives.HardUpdate`).
+        optimizer: over every parameter the losses train.
+        grad_clip: the gradient norm clip of every step.
+        margin_loss, margin_weight: :class:`~omnidrl.objectives.ExpertMarginLoss` and its
+            weight (None: off); it reads the TD loss's own Q-values.
+        classification_loss: :class:`~omnidrl.objectives.ClassificationLoss` (None: no
+            classifier). Its batch is the replayed batch, or part of it and a sample of
+            ``start_crops`` (a replay buffer of start crops, see
+            :func:`omnidrl.replay.make_start_crops`).
+        cls_mode: ``"alternate"`` (a separate classifier step after each DQN step, the
+            paper) or ``"sum"`` (one step on the summed losses); cls_weight: its weight.
+        augment: called on each replayed batch before the losses (e.g.
+            :class:`omnidrl.augment.PhotometricAugment`); None: none.
+    """
+
+    def __init__(self, dqn_loss, target_updater, optimizer: torch.optim.Optimizer, *, grad_clip: float = 10.0,
+                 margin_loss=None, margin_weight: float = 0.0, classification_loss=None, start_crops=None,
+                 cls_mode: str = "alternate", cls_weight: float = 1.0,
+                 augment: Callable[[TensorDictBase], TensorDictBase] | None = None) -> None:
+        if cls_mode not in ("alternate", "sum"):
+            raise ValueError(f"cls_mode must be 'alternate' or 'sum', got {cls_mode!r}")
+        self.dqn_loss, self.target_updater, self.optimizer = dqn_loss, target_updater, optimizer
+        self.parameters = [p for group in optimizer.param_groups for p in group["params"]]
+        self.grad_clip = grad_clip
+        self.margin_loss, self.margin_weight = margin_loss, margin_weight
+        self.classification_loss, self.start_crops = classification_loss, start_crops
+        self.cls_mode, self.cls_weight = cls_mode, cls_weight
+        self.augment = augment
+
+    def classifier_batch(self, batch: TensorDictBase) -> TensorDictBase:
+        """The classifier's batch: the replayed crops, or some of them and start crops."""
+        if self.start_crops is None:
+            return batch
+        starts = self.start_crops.sample().select("pixels", "person_coverage").to(batch.device)
+        replayed = max(batch.shape[0] - starts.shape[0], 0)
+        return torch.cat((batch[:replayed].select("pixels", "person_coverage"), starts))
+
+    def _optimise(self, loss: torch.Tensor) -> None:
+        self.optimizer.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.parameters, self.grad_clip)
+        self.optimizer.step()
+
+    def step(self, batch: TensorDictBase) -> dict[str, float]:
+        """One Double-DQN step (and its classifier step): the losses and accuracies as floats.
+
+        The batch gets the loss's ``td_error`` (the priority of prioritized replay).
+        """
+        if self.augment is not None:
+            batch = self.augment(batch)
+        out: dict[str, float] = {}
+        loss_td, q_values = dqn_loss_with_values(self.dqn_loss, batch)  # the Q-values also serve the margin loss
+        loss = loss_td["loss"]
+        if self.margin_loss is not None:
+            m = self.margin_loss(batch, action_value=q_values)
+            loss = loss + self.margin_weight * m["loss_margin"]
+            out["margin_loss"], out["expert_agreement"] = m["loss_margin"].item(), m["expert_agreement"].item()
+        if self.classification_loss is not None and self.cls_mode == "sum":
+            c = self.classification_loss(self.classifier_batch(batch))
+            loss = loss + self.cls_weight * c["loss_classification"]
+            out["classification_loss"], out["cls_accuracy"] = c["loss_classification"].item(), c["accuracy"].item()
+        self._optimise(loss)
+        self.target_updater.step()
+        if self.classification_loss is not None and self.cls_mode == "alternate":
+            c = self.classification_loss(self.classifier_batch(batch))
+            self._optimise(self.cls_weight * c["loss_classification"])
+            out["classification_loss"], out["cls_accuracy"] = c["loss_classification"].item(), c["accuracy"].item()
+        out["dqn_loss"] = loss_td["loss"].item()
+        return out
+
+    def state_dict(self) -> dict:
+        return {"dqn_loss": self.dqn_loss.state_dict(), "optimizer": self.optimizer.state_dict()}
+
+    def load_state_dict(self, state: Mapping) -> None:
+        self.dqn_loss.load_state_dict(state["dqn_loss"])
+        self.optimizer.load_state_dict(state["optimizer"])
+
+
+@dataclass
+class Evaluator:
+    """The paper's test protocol on the first ``images`` test images (all when 0), with the agent greedy.
+
+    Builds a fresh evaluation environment each call (``config``'s crop and episode rules),
+    puts the network in eval mode for the run and back in train mode after.
+    """
+
+    test_set: object
+    config: Config
+    agent: Agent
+    kind: str = "omni"
+    device: str = "cpu"
+    seed: int = 0
+    unwarper: object = None
+    progress: bool = True
+
+    def __call__(self, images: int = 0) -> dict:
+        eval_set = first_images(self.test_set, images)
+        env = make_env(eval_set, self.config, kind=self.kind, mode="eval", num_envs=min(64, 6 * len(eval_set)),
+                       device=self.device, seed=self.seed, unwarper=self.unwarper)
+        self.agent.network.eval()
+        try:
+            metrics, _ = evaluate(env, self.agent.actor, self.agent.scorer(), progress=self.progress)
+        finally:
+            self.agent.network.train()
+        return metrics
+
+
+def log_collected(logger, env: BoxSearchEnv, data: TensorDictBase, step: int, env_index: int = 0) -> None:
+    """Stream one env slot's transitions of a collected batch (N, T) to a :class:`~omnidrl.logging.RerunLogger`.
+
+    Images and ground truth are looked up by each transition's ``image_index``, so this
+    stays right across the resets that happened inside the batch.
+    """
+    if data.ndim != 2:
+        raise ValueError(f"data must be a collected batch with dims (N, T), got batch size {tuple(data.batch_size)}")
+    one = data[env_index : env_index + 1]
+    for t in range(one.shape[1]):
+        td = one[:, t]
+        idx = td.get("image_index")
+        logger.log_transition(
+            td, getattr(env, "camera", None), env.data_images[idx], env.data_boxes[idx], env.data_valid[idx],
+            step=step - one.shape[1] + t + 1, env_indices=(0,),
+        )
+
+
+@contextmanager
+def terminate_as_interrupt():
+    """Within the block, SIGTERM raises :class:`KeyboardInterrupt` as Ctrl-C does (so both checkpoint)."""
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread: leave signals alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+@dataclass
+class Trainer:
+    """Collect → store → update → schedules → evaluate → checkpoint (see the module docstring).
+
+    Args:
+        env: the training environment (its slots collect with ``policy``).
+        policy: the acting policy: the agent's actor, exploration and any expert modules.
+        agent: the agent being trained (saved in checkpoints).
+        buffer: the replay buffer (uniform or prioritized: one with
+            ``update_tensordict_priority`` gets the TD errors of every update).
+        learner: the update (:class:`Learner`).
+        schedules: annealed modules advanced by the frames collected (exploration, guided
+            exploration), by name; their states are checkpointed.
+        config: the run's configuration (its ``train`` section drives the loop).
+        evaluator: the periodic and final evaluation (:class:`Evaluator`).
+        checkpoint_path: where checkpoints go; run: plain data stored with them.
+        demonstrations: an oracle policy whose transitions seed the buffer (``config.expert``).
+        env_factory, workers: with ``workers > 1``, TorchRL's ``MultiSyncCollector`` over
+            ``workers`` copies of ``env_factory()``.
+    """
+
+    env: BoxSearchEnv
+    policy: Callable
+    agent: Agent
+    buffer: object
+    learner: Learner
+    config: Config
+    evaluator: Callable[[int], dict]
+    checkpoint_path: Path
+    run: dict
+    schedules: dict = field(default_factory=dict)
+    demonstrations: Callable | None = None
+    env_factory: Callable | None = None
+    workers: int = 1
+    device: str = "cpu"
+    progress: bool = True
+    name: str = "train"
+
+    def __post_init__(self) -> None:
+        from .envs.oracle import GreedyIoUPolicy
+
+        if self.workers > 1 and any(isinstance(m, GreedyIoUPolicy) for m in self.policy.modules()):
+            raise ValueError("--workers > 1 needs the oracle's aids off (--guided 0 --margin 0): the oracle reads "
+                             "the environment of this process")
+        self.checkpoint_path = Path(self.checkpoint_path)
+        self.logger = None
+        self.frames, self.updates, self.elapsed_before = 0, 0, 0.0
+        self.curve: list[dict] = []
+        self.stats: dict[str, float] = {}
+        self._start = time.time()
+
+    # ------------------------------------------------------------------ state
+    def elapsed(self) -> float:
+        return self.elapsed_before + time.time() - self._start
+
+    def training_state(self) -> dict:
+        return {"frames": self.frames, "updates": self.updates, "elapsed": self.elapsed(), "curve": self.curve,
+                "rng": rng_state(), "env_rng": self.env.rng.get_state(),
+                "state": {**self.learner.state_dict(), **{k: s.state_dict() for k, s in self.schedules.items()}}}
+
+    def save(self) -> None:
+        """Write the checkpoint (atomically)."""
+        self.agent.save(self.checkpoint_path, config=self.config, run=self.run, training=self.training_state())
+
+    def restore(self, training: Mapping) -> None:
+        """Continue from a checkpoint's ``training`` entry: counters, curve, every state, RNGs."""
+        self.learner.load_state_dict(training["state"])
+        for name, module in self.schedules.items():
+            module.load_state_dict(training["state"][name], strict=False)
+        self.frames, self.updates = int(training["frames"]), int(training["updates"])
+        self.curve = list(training.get("curve", []))
+        self.elapsed_before = float(training["elapsed"])
+        set_rng_state(training["rng"])
+        self.env.rng.set_state(training["env_rng"])
+
+    # ------------------------------------------------------------------ pieces
+    def update(self, batch: TensorDictBase) -> None:
+        self.stats = self.learner.step(batch)
+        update_priority = getattr(self.buffer, "update_tensordict_priority", None)
+        if update_priority is not None:
+            update_priority(batch)
+        self.updates += 1
+
+    def _demonstrate(self) -> None:
+        """DQfD's seeding: the oracle's transitions fill the buffer, then optional pre-training on them."""
+        expert = self.config.expert
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            demos = self.env.rollout(expert.demo_frames // self.env.num_envs + 1, self.demonstrations, break_when_any_done=False)
+        demos.set("expert_action", demos.get("action"))
+        self.buffer.extend(replay_view(demos.reshape(-1))[: expert.demo_frames])
+        for _ in tqdm(range(expert.pretrain_updates), desc="pre-training on demonstrations", unit="update", disable=not self.progress):
+            self.update(self.buffer.sample().to(self.device))
+
+    def _point(self, metrics: dict) -> dict:
+        return {"frames": self.frames, "updates": self.updates, "seconds": round(self.elapsed(), 1),
+                **{k: metrics[k] for k in ("correct_pct", "avg_iou", "avg_steps", "images")}}
+
+    def _collector(self, remaining: int):
+        frames_per_batch = self.config.train.frames_per_batch
+        total = max(remaining, frames_per_batch)
+        if self.workers > 1:
+            return MultiSyncCollector([self.env_factory] * self.workers, self.policy, frames_per_batch=frames_per_batch,
+                                      total_frames=total, device=self.device)
+        return Collector(self.env, self.policy, frames_per_batch=frames_per_batch, auto_register_policy_transforms=False,
+                         total_frames=total, device=self.device)
+
+    # ------------------------------------------------------------------ the loop
+    def fit(self, logger=None, resumed: bool = False) -> dict:
+        """Train to ``config.train.total_frames``, checkpoint, evaluate on the whole test split;
+        returns the final metrics (with the learning curve under ``curve``).
+
+        ``logger``: a :class:`~omnidrl.logging.RerunLogger` (or None) streaming env slot 0's
+        transitions, every update's scalars and every evaluation.
+        Ctrl-C or SIGTERM writes a checkpoint, then exits with a message naming ``--resume``.
+        """
+        train = self.config.train
+        self.logger = logger
+        if self.demonstrations is not None and self.config.expert.demo_frames and not resumed:
+            self._demonstrate()
+        collector = self._collector(train.total_frames - self.frames)
+        bar = tqdm(total=train.total_frames, initial=self.frames, desc=self.name, unit="frame", disable=not self.progress)
+        last_ckpt = last_eval = self.frames
+        temperature = self.schedules.get("exploration")
+        try:
+            with terminate_as_interrupt():
+                for data in collector:
+                    if self.frames >= train.total_frames:
+                        break
+                    self.frames += data.numel()
+                    bar.update(data.numel())
+                    if self.workers == 1 and self.logger is not None:
+                        log_collected(self.logger, self.env, data if data.ndim == 2 else data.unsqueeze(0), self.frames)
+                    self.buffer.extend(replay_view(data.reshape(-1)))
+                    for module in self.schedules.values():
+                        module.step(data.numel())
+                    if len(self.buffer) >= train.warmup_frames:
+                        for _ in range(train.updates_per_batch):
+                            self.update(self.buffer.sample().to(self.device))
+                        collector.update_policy_weights_()
+                    if self.logger is not None:
+                        self.logger.log_update(self.frames, temperature=getattr(temperature, "temperature", None),
+                                               lr=self.learner.optimizer.param_groups[0]["lr"], replay_fill=len(self.buffer),
+                                               updates=self.updates, mean_q=data["chosen_action_value"].mean().item(), **self.stats)
+                    episode_reward = data["next", "reward"][data["next", "done"]].float()
+                    bar.set_postfix(loss=f"{self.stats.get('dqn_loss', float('nan')):.3f}",
+                                    agree=f"{self.stats.get('expert_agreement', float('nan')):.2f}",
+                                    T=f"{temperature.temperature:.2f}" if hasattr(temperature, "temperature") else "",
+                                    trig=f"{episode_reward.mean().item():.1f}" if episode_reward.numel() else "")
+                    if train.eval_every and self.frames - last_eval >= train.eval_every:
+                        point = self.evaluator(train.eval_images)
+                        self.curve.append(self._point(point))
+                        if self.logger is not None:
+                            self.logger.log_eval(point, self.frames)
+                        last_eval = self.frames
+                    if self.frames - last_ckpt >= train.checkpoint_every:
+                        self.save()
+                        last_ckpt = self.frames
+        except KeyboardInterrupt:
+            self.save()
+            collector.shutdown()
+            bar.close()
+            sys.exit(f"\ninterrupted at frame {self.frames}: checkpoint written to {self.checkpoint_path}; "
+                     "continue with --resume")
+        collector.shutdown()
+        bar.close()
+        self.save()
+        train_seconds = self.elapsed()
+        metrics = self.evaluator(0)
+        metrics.update(train_seconds=train_seconds, wall_seconds=self.elapsed(), updates=self.updates,
+                       train_steps=self.frames, curve=self.curve + [self._point(metrics)])
+        if self.logger is not None:
+            self.logger.log_eval({k: v for k, v in metrics.items() if isinstance(v, (int, float)) and not isinstance(v, bool)},
+                                 self.frames)
+        return metrics
