@@ -253,13 +253,18 @@ def _frame_tensor(bgr: np.ndarray) -> Tensor:
     return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).contiguous()
 
 
-def read_frames(source: str | os.PathLike) -> Iterator[tuple[str, Tensor]]:
+def read_frames(source: str | os.PathLike) -> Iterator[tuple[str, Tensor | FrameError]]:
     """Frames ``(name, (3, H, W) uint8 RGB)`` of an image file, a folder of images (sorted by
     name) or a video file; video frames are named ``<file>#<index>``.
 
-    Raises :class:`FileNotFoundError` for a missing path and :class:`FrameError` for an
-    unreadable image, a folder without images or a video with no readable frame (checked
-    before the first frame is yielded).
+    An image that cannot be read (missing, truncated, not an image) comes as
+    ``(name, FrameError)`` in its place, so a caller can report it and go on with the others.
+    Images are decoded as datasets decode them (:func:`omnidrl.io.decode_image`: 8 bits, 16-bit
+    files by value // 256, EXIF orientation ignored).
+
+    Raises :class:`FileNotFoundError` for a missing path and :class:`FrameError` for a
+    folder without images or a video with no readable frame (checked before the first frame
+    is yielded).
     """
     import cv2
 
@@ -282,16 +287,14 @@ def read_frames(source: str | os.PathLike) -> Iterator[tuple[str, Tensor]]:
     return _read_video(path, capture, first)
 
 
-def _read_images(files: list[Path]) -> Iterator[tuple[str, Tensor]]:
-    import cv2
+def _read_images(files: list[Path]) -> Iterator[tuple[str, Tensor | FrameError]]:
+    from .io import decode_image
 
     for f in files:
-        image = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
-        if image is None:
-            raise FrameError(f"{f}: not a readable image")
-        if image.dtype != np.uint8:
-            image = cv2.convertScaleAbs(image, alpha=255.0 / max(float(image.max()), 1.0))
-        yield str(f), _frame_tensor(image)
+        try:
+            yield str(f), decode_image(f.read_bytes(), str(f))
+        except (OSError, ValueError) as exc:
+            yield str(f), FrameError(str(exc) if str(f) in str(exc) else f"{f}: {exc}")
 
 
 def _read_video(path: Path, capture, first: np.ndarray) -> Iterator[tuple[str, Tensor]]:

@@ -42,14 +42,13 @@ def main(argv=None) -> dict:
     seed_everything(args.seed)
     show = not args.no_progress
 
-    # data and environment: training slots draw random train images; evaluation walks the test split
+    # data: training slots draw random train images; evaluation walks the test split
     dataset, train_set, test_set = load_splits(args.data, show)
     unwarper = Unwarper(dataset.camera) if args.unwarp else None  # the panorama around the mirror axis
-    with user_errors(f"preset {cfg.name!r}: "):
+    # environment and agent: the DQN-only network and TorchRL's QValueActor over it (honouring the no-undo action_mask)
+    with user_errors(f"preset {cfg.name!r}: "):  # a value the environment or the network rejects: one line
         env = make_env(train_set, cfg, kind=kind, device=args.device, seed=args.seed, unwarper=unwarper)
-
-    # the agent: the DQN-only network and TorchRL's QValueActor over it (honouring the no-undo action_mask)
-    net = DQNNet(cfg.env.crop_size, extra_dim(env), hidden=cfg.network.hidden)
+        net = DQNNet(cfg.env.crop_size, extra_dim(env), hidden=cfg.network.hidden)
     agent = Agent(net.to(args.device), env)
 
     # exploration: Boltzmann (the paper); the greedy IoU oracle labels every step and guides some actions

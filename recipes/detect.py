@@ -15,6 +15,7 @@ See :mod:`omnidrl.detect` for the search (starts, merging, inhibition of return)
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 import time
@@ -25,11 +26,13 @@ import torch
 from tqdm.auto import tqdm
 
 from omnidrl.camera import CalibrationError
+from omnidrl.cli import user_errors
 from omnidrl.detect import Detector, FrameError, read_frames
 from omnidrl.evaluation import multi_person_metrics
 from omnidrl.geometry import box_iou
 from omnidrl.logging import RerunLogger, detection_blueprint
 from omnidrl.ocam import load_camera
+from omnidrl.run import check_writable_folder
 from omnidrl.io import write_json
 
 
@@ -42,7 +45,8 @@ def parse_args(argv) -> argparse.Namespace:
     p.add_argument("--calibration", help="the camera's calibration: YAML (omnidrl / OpenCV omnidir) or OCamCalib calib_results.txt; needed with --input")
     p.add_argument("--split", default="test", help="with --data: the split to use ('all' for every image)")
     p.add_argument("--images", type=int, default=0, help="only the first N frames (0: all)")
-    p.add_argument("--out", default=None, help="output folder (default logs/detect-<input name>)")
+    p.add_argument("--out", default=None, help="output folder (default logs/detect-<input name>-<hash of its path>)")
+    p.add_argument("--overwrite", action="store_true", help="replace the results already in --out")
     p.add_argument("--batch", type=int, default=8, help="frames searched at once")
     p.add_argument("--rounds", type=int, default=2, help="searches per frame, with inhibition of return between them")
     p.add_argument("--merge-iou", type=float, default=0.3, help="proposals overlapping a detection more than this are merged")
@@ -75,8 +79,24 @@ def dataset_frames(data: str, split: str, show: bool):
         raise ValueError(f"the {split!r} split of {data} has no images")
     boxes, valid = part.boxes()
     truth = [boxes[i][valid[i]] for i in range(len(part))]
-    frames = ((str(part.image_path(i)), part.load_image(i)) for i in range(len(part)))
+    frames = ((str(part.image_path(i)), _load(part, i)) for i in range(len(part)))
     return part.camera, frames, truth, len(part)
+
+
+def _load(dataset, i: int):
+    try:
+        return dataset.load_image(i)
+    except ValueError as exc:
+        return FrameError(str(exc))
+
+
+def default_out(args) -> Path:
+    """``logs/detect-<name>-<8 hex digits of the input's resolved path>``: one folder per input."""
+    source = str(Path(args.input).resolve()) if args.input else f"{args.data}:{args.split}"
+    return Path("logs") / f"detect-{Path(args.input or args.data).stem or 'frames'}-{hashlib.sha1(source.encode()).hexdigest()[:8]}"
+
+
+RESULT_FILES = ("detections.jsonl", "metrics.json", "detections.rrd")
 
 
 def main(argv=None) -> dict:
@@ -84,7 +104,12 @@ def main(argv=None) -> dict:
     if args.threads:
         torch.set_num_threads(args.threads)
     show = not args.no_progress
-    out = Path(args.out or f"logs/detect-{Path(args.input or args.data).stem or 'frames'}")
+    out = Path(args.out) if args.out else default_out(args)
+    with user_errors():  # the output folder is checked before anything is loaded, and never overwritten silently
+        check_writable_folder(out)
+        held = [n for n in RESULT_FILES if (out / n).exists()]
+        if held and not args.overwrite:
+            raise ValueError(f"{out} already holds results ({', '.join(held)}): choose another --out or pass --overwrite")
 
     # the camera, the frames, and (for a dataset) the people to score against
     truth = None
@@ -108,58 +133,72 @@ def main(argv=None) -> dict:
         logger = RerunLogger(out.name, out.parent, spawn=args.rerun_spawn, connect=args.rerun_connect,
                              file_name="detections.rrd", blueprint=detection_blueprint())
     iou_camera = camera.to("cpu", torch.float64)
-    results, count, people, start = [], 0, 0, time.perf_counter()
+    results, scored_truth, failed, people, start = [], [], [], 0, time.perf_counter()
+    done = 0
     bar = tqdm(total=total, desc="detecting", unit="frame", disable=not show)
     status = 0
+
+    def search(batch: list[tuple[int, str, torch.Tensor]], jsonl) -> None:
+        nonlocal people, done
+        images = torch.stack([f for _, _, f in batch])
+        for (index, name, image), dets in zip(batch, detector.detect(images)):
+            jsonl.write(json.dumps({"frame": index, "source": name, "detections": [d.to_json() for d in dets]}) + "\n")
+            jsonl.flush()
+            boxes = torch.tensor([d.box for d in dets], dtype=torch.float64).reshape(-1, 5)
+            scores = torch.tensor([d.score for d in dets], dtype=torch.float64)
+            results.append((boxes, scores))
+            gt = truth[index] if truth is not None else None
+            if gt is not None:
+                scored_truth.append(gt)
+            if logger is not None:
+                logger.log_detections(index, image, camera, boxes, scores.tolist(), name=name, gt_boxes=gt)
+            people += len(dets)
+            done += 1
+        bar.set_postfix(people=people, failed=len(failed))
+
     with open(out / "detections.jsonl", "w", encoding="utf-8") as jsonl:
         try:
-            while True:
-                batch = list(islice(frames, args.batch))
-                if not batch:
-                    break
-                names = [n for n, _ in batch]
-                for n, f in batch:
-                    if tuple(f.shape[-2:]) != (camera.height, camera.width):
-                        raise FrameError(f"{n}: the frame is {f.shape[-1]}x{f.shape[-2]} pixels but the calibration is for "
-                                         f"{camera.width}x{camera.height}")
-                images = torch.stack([f for _, f in batch])
-                for k, dets in enumerate(detector.detect(images)):
-                    line = {"frame": count, "source": names[k], "detections": [d.to_json() for d in dets]}
-                    jsonl.write(json.dumps(line) + "\n")
-                    jsonl.flush()
-                    boxes = torch.tensor([d.box for d in dets], dtype=torch.float64).reshape(-1, 5)
-                    scores = torch.tensor([d.score for d in dets], dtype=torch.float64)
-                    results.append((boxes, scores))
-                    if logger is not None:
-                        gt = truth[count] if truth is not None else None
-                        logger.log_detections(count, images[k], camera, boxes, scores.tolist(), name=names[k], gt_boxes=gt)
-                    count += 1
-                    people += len(dets)
-                bar.update(len(batch))
-                bar.set_postfix(people=people)
-        except FrameError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            status = 1
+            pending = []
+            for index, (name, frame) in enumerate(frames):
+                problem = frame if isinstance(frame, FrameError) else None
+                if problem is None and tuple(frame.shape[-2:]) != (camera.height, camera.width):
+                    problem = FrameError(f"{name}: the frame is {frame.shape[-1]}x{frame.shape[-2]} pixels but the "
+                                         f"calibration is for {camera.width}x{camera.height}")
+                bar.update(1)
+                if problem is not None:  # reported on its own line; the other frames go on
+                    print(f"error: {problem}", file=sys.stderr)
+                    failed.append({"frame": index, "source": name, "error": str(problem)})
+                    continue
+                pending.append((index, name, frame))
+                if len(pending) == args.batch:
+                    search(pending, jsonl)
+                    pending = []
+            if pending:
+                search(pending, jsonl)
         except KeyboardInterrupt:
-            print(f"\ninterrupted after {count} frame(s)", file=sys.stderr)
+            print(f"\ninterrupted after {done} frame(s)", file=sys.stderr)
             status = 130
         finally:
             bar.close()
             if logger is not None:
                 logger.close()
     elapsed = time.perf_counter() - start
-    metrics = {"frames": count, "detections": people, "seconds": elapsed, "frames_per_s": count / elapsed if elapsed else 0.0,
-               "net_evals_per_frame": detector.net_evals / max(count, 1), "checkpoint": str(args.checkpoint),
-               "input": args.input or f"{args.data}:{args.split}", "device": args.device, "batch": args.batch,
-               "rounds": args.rounds, "merge_iou": args.merge_iou}
-    if truth is not None and count:
-        scored = multi_person_metrics(results, truth[:count], lambda a, b: box_iou(iou_camera, a, b), iou_threshold=0.5)
+    metrics = {"frames": done, "failed_frames": failed, "detections": people, "seconds": elapsed,
+               "frames_per_s": done / elapsed if elapsed else 0.0, "net_evals_per_frame": detector.net_evals / max(done, 1),
+               "checkpoint": str(args.checkpoint), "input": args.input or f"{args.data}:{args.split}", "device": args.device,
+               "batch": args.batch, "rounds": args.rounds, "merge_iou": args.merge_iou}
+    if truth is not None and done:
+        scored = multi_person_metrics(results, scored_truth, lambda a, b: box_iou(iou_camera, a, b), iou_threshold=0.5)
         metrics.update(scored)
         print(f"precision {scored['precision']:.3f}  recall {scored['recall']:.3f}  AP50 {scored['ap50']:.3f}  "
               f"({int(scored['true_positives'])} of {int(scored['people'])} people, {int(scored['detections'])} detections)")
     write_json(out / "metrics.json", metrics)
-    print(f"{count} frame(s), {people} detection(s), {metrics['frames_per_s']:.2f} frames/s; wrote {out}/detections.jsonl"
+    print(f"{done} frame(s), {people} detection(s), {metrics['frames_per_s']:.2f} frames/s; wrote {out}/detections.jsonl"
           + ("" if args.no_record else ", detections.rrd") + ", metrics.json")
+    if failed:
+        print(f"error: {len(failed)} frame(s) could not be searched (listed above and under failed_frames in metrics.json)",
+              file=sys.stderr)
+        status = status or 1
     if status:
         sys.exit(status)
     return metrics

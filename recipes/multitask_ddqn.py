@@ -42,14 +42,13 @@ def main(argv=None) -> dict:
     seed_everything(args.seed)
     show = not args.no_progress
 
-    # data and environment: training slots draw random train images; evaluation walks the test split
+    # data: training slots draw random train images; evaluation walks the test split
     _, train_set, test_set = load_splits(args.data, show)
-    with user_errors(f"preset {cfg.name!r}: "):
-        env = make_env(train_set, cfg, device=args.device, seed=args.seed)
-
-    # the agent: a Q-network whose first convolutions a pedestrian classifier shares; TorchRL's
+    # environment and agent: a Q-network whose first convolutions a pedestrian classifier shares; TorchRL's
     # QValueActor over it (honouring the env's no-undo action_mask), and the classifier branch
-    net = MultiTaskNet(cfg.env.crop_size, extra_dim(env), hidden=cfg.network.hidden, cls_hidden=cfg.network.cls_hidden)
+    with user_errors(f"preset {cfg.name!r}: "):  # a value the environment or the network rejects: one line
+        env = make_env(train_set, cfg, device=args.device, seed=args.seed)
+        net = MultiTaskNet(cfg.env.crop_size, extra_dim(env), hidden=cfg.network.hidden, cls_hidden=cfg.network.cls_hidden)
     agent = Agent(net.to(args.device), env)
 
     # exploration: Boltzmann (the paper); the greedy IoU oracle labels every step and guides some actions

@@ -6,6 +6,19 @@ import pytest
 import torch
 
 
+def pytest_collection_modifyitems(config, items):
+    """``omnidir`` tests compare with ``cv2.omnidir``, which only OpenCV's contrib build has (the
+    project depends on opencv-python-headless; CI runs them in a second environment with the contrib build)."""
+    import cv2
+
+    if hasattr(cv2, "omnidir"):
+        return
+    skip = pytest.mark.skip(reason="cv2.omnidir is in opencv-contrib-python-headless only (CI's second environment)")
+    for item in items:
+        if "omnidir" in item.keywords:
+            item.add_marker(skip)
+
+
 @pytest.fixture
 def one_thread():
     """One intra-op thread: these batches are tiny, and on a loaded 2-core machine torch's

@@ -119,12 +119,14 @@ def test_hyperbolic_mirror_image_disc_and_root():
 
 
 # ---------------------------------------------------------------------- OpenCV reference
+@pytest.mark.omnidir
 def test_project_matches_opencv(cam):
     pts = random_points(300, seed=0, min_cos=-0.3)
     ours = cam.project(torch.from_numpy(pts)).numpy()
     np.testing.assert_allclose(ours, cv2_project(pts), rtol=0, atol=1e-9)
 
 
+@pytest.mark.omnidir
 def test_project_world_matches_opencv_with_pose():
     rvec = np.array([0.3, -0.2, 0.9])
     tvec = np.array([0.1, -0.4, 1.5])
@@ -138,6 +140,7 @@ def test_project_world_matches_opencv_with_pose():
     np.testing.assert_allclose(ours, cv2_project(world, rvec=rvec, tvec=tvec), rtol=1e-12, atol=1e-9)
 
 
+@pytest.mark.omnidir
 def test_unproject_matches_opencv_undistort(cam):
     # cv2.omnidir.undistortPoints (R = I) returns the perspective normalised point (x/z, y/z) of the ray
     pix = cv2_project(random_points(300, seed=2))
@@ -212,6 +215,7 @@ def test_gradcheck_project_and_unproject(cam):
     assert torch.autograd.gradcheck(cam.unproject, (px,))
 
 
+@pytest.mark.omnidir
 @pytest.mark.parametrize("shape", [(), (1,), (2,), (2, 3)])
 def test_batch_shapes(cam, shape):
     n = math.prod(shape)

@@ -188,6 +188,7 @@ def test_box_edges_lie_on_their_conics(cam):
 
 
 # ---------------------------------------------------------------------- outline and bounds
+@pytest.mark.omnidir
 def test_box_outline_walks_the_corners(cam):
     box = torch.tensor([1.8, 0.4, 0.0, 0.7, 1.7], dtype=F64)
     n = 6

@@ -1,0 +1,85 @@
+"""Prioritized sampling without TorchRL's compiled extension, against the formulas of Schaul et al.
+(P(i) = p_i^α / Σ p^α, weights (p_i / p_min)^-β), and the exploration example's action mask."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.modules import EGreedyModule
+
+from omnidrl.replay import MinTree, SumTree, TorchPrioritizedSampler
+
+CHI2_5DOF_P001 = 20.515  # 99.9 % quantile, 5 degrees of freedom
+
+
+def test_trees_answer_like_plain_sums_and_minima():
+    g = torch.Generator().manual_seed(0)
+    values = torch.rand(50, generator=g, dtype=torch.float64) + 0.1
+    s, m = SumTree(64), MinTree(64)
+    s[torch.arange(50)] = values
+    m[torch.arange(50)] = values
+    assert s.query(0, 50) == pytest.approx(float(values.sum()))
+    assert s.query(10, 20) == pytest.approx(float(values[10:20].sum()))
+    assert m.query(0, 50) == pytest.approx(float(values.min())) and m.query(50, 64) == float("inf")
+    assert s[3] == pytest.approx(float(values[3])) and torch.equal(s[torch.tensor([1, 2])], values[1:3])
+    # the lower bound of a mass is the first index whose prefix sum exceeds it
+    prefix = values.cumsum(0)
+    mass = torch.tensor([0.0, float(prefix[0]) * 0.5, float(prefix[7]) + 1e-9, float(prefix[-1]) - 1e-9], dtype=torch.float64)
+    assert s.scan_lower_bound(mass).tolist() == [0, 0, 8, 49]
+    with pytest.raises(ValueError, match="capacity"):
+        SumTree(0)
+
+
+def test_prioritized_sampler_frequencies_and_weights_follow_the_priorities():
+    alpha, beta, eps = 0.7, 0.5, 1e-8
+    priority = torch.tensor([0.5, 1.0, 2.0, 4.0, 0.1, 3.0])
+    sampler = TorchPrioritizedSampler(6, alpha=alpha, beta=beta, eps=eps)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(6), sampler=sampler, batch_size=20_000)
+    buffer.extend(TensorDict({"x": torch.arange(6)}, [6]))
+    buffer.update_priority(torch.arange(6), priority)
+    torch.manual_seed(0)
+    import numpy as np
+
+    np.random.seed(0)  # TorchRL's sampler draws its masses from NumPy's global generator
+    batch = buffer.sample()
+    counts = torch.bincount(batch["x"], minlength=6).double()
+    p = (priority.double() + eps) ** alpha
+    expected = p / p.sum() * counts.sum()
+    assert float(((counts - expected) ** 2 / expected).sum()) < CHI2_5DOF_P001
+    weights = batch["priority_weight"].double()
+    torch.testing.assert_close(weights, (p[batch["x"]] / p.min()) ** -beta, rtol=1e-5, atol=1e-6)
+
+
+def test_td_errors_become_priorities_after_an_update():
+    """What the Trainer does after each update: TD errors written by the loss become priorities."""
+    sampler = TorchPrioritizedSampler(8, alpha=1.0, beta=0.4, eps=0.0)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(8), sampler=sampler, priority_key="td_error", batch_size=8)
+    buffer.extend(TensorDict({"x": torch.arange(8.0)}, [8]))
+    batch = buffer.sample()
+    batch["td_error"] = batch["x"] * 0 + batch["index"].double() + 1.0  # as DQNLoss writes it, one per sample
+    buffer.update_tensordict_priority(batch)
+    stored = sampler._sum_tree[torch.arange(8)]
+    seen = batch["index"].unique()
+    torch.testing.assert_close(stored[seen], seen.double() + 1.0)
+
+
+def test_egreedy_with_the_action_mask_never_takes_a_forbidden_action():
+    """TorchRL's EGreedyModule given ``action_mask`` (recipes/examples/egreedy.py): random and greedy
+    actions alike stay within the allowed ones; without the mask, random actions break it."""
+    from torchrl.data import OneHot
+
+    n = 4000
+    g = torch.Generator().manual_seed(0)
+    mask = torch.ones(n, 9, dtype=torch.bool)
+    mask[torch.arange(n), torch.randint(0, 8, (n,), generator=g)] = False  # one forbidden move per slot
+    greedy = torch.nn.functional.one_hot(torch.full((n,), 8), 9)
+    td = TensorDict({"action": greedy, "action_mask": mask}, [n])
+    torch.manual_seed(0)
+    with_mask = EGreedyModule(OneHot(9), eps_init=1.0, eps_end=1.0, annealing_num_steps=1, action_mask_key="action_mask")
+    without = EGreedyModule(OneHot(9), eps_init=1.0, eps_end=1.0, annealing_num_steps=1)
+    taken = with_mask(td.clone())["action"].bool()
+    assert not (taken & ~mask).any()
+    taken = without(td.clone())["action"].bool()
+    assert (taken & ~mask).any(-1).float().mean() > 0.05  # about 1 in 9 draws is the forbidden move
