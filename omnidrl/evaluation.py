@@ -40,7 +40,7 @@ from .envs.base import TRIGGER, BoxSearchEnv
 
 __all__ = [
     "RunRecords", "run_pairs", "score_starts", "select_pairs", "detection_metrics", "evaluate", "format_paper_table",
-    "match_detections", "average_precision", "multi_person_metrics",
+    "match_detections", "matched_ious", "average_precision", "multi_person_metrics",
 ]
 
 
@@ -272,18 +272,25 @@ def match_detections(scores: Tensor, ious: Tensor, iou_threshold: float = 0.5) -
     Detections are taken best score first; each takes the unmatched ground truth it overlaps
     most, if that IoU is at least ``iou_threshold``; a ground truth matches at most once.
     """
+    return matched_ious(scores, ious, iou_threshold)[0]
+
+
+def matched_ious(scores: Tensor, ious: Tensor, iou_threshold: float = 0.5) -> tuple[Tensor, Tensor]:
+    """:func:`match_detections`'s true positives (D,) and the IoU (D,) of each with the ground
+    truth it matched (0 where none)."""
     d = scores.shape[0]
     tp = torch.zeros(d, dtype=torch.bool)
+    out = torch.zeros(d, dtype=torch.float64)
     if d == 0 or ious.shape[-1] == 0:
-        return tp
+        return tp, out
     free = torch.ones(ious.shape[1], dtype=torch.bool)
     for i in torch.argsort(-scores, stable=True).tolist():
         cand = torch.where(free, ious[i], torch.full_like(ious[i], -1.0))
         best = int(cand.argmax())
         if float(cand[best]) >= iou_threshold:
-            tp[i] = True
+            tp[i], out[i] = True, float(cand[best])
             free[best] = False
-    return tp
+    return tp, out
 
 
 def average_precision(scores: Tensor, true_positive: Tensor, num_ground_truth: int, recall_points: int = 101) -> float:

@@ -1,0 +1,115 @@
+"""Rotated-box annotations (CEPDOF-style) and scoring outlines against them, against hand-derived areas."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from omnidrl.rbox import RBoxError, enclosing_rbox, load_rbox_annotations, rbox_corners, region_iou, score_against_rboxes
+
+
+def square(x0, y0, side):
+    return np.array([[x0, y0], [x0 + side, y0], [x0 + side, y0 + side], [x0, y0 + side]], dtype=np.float64)
+
+
+def test_region_iou_by_hand():
+    a = square(10, 10, 40)
+    assert region_iou(a, a) == pytest.approx(1.0)
+    # shifted by half its side: intersection 20 x 40 = 800, union 2 * 1600 - 800 = 2400
+    assert region_iou(a, square(30, 10, 40)) == pytest.approx(1 / 3)
+    assert region_iou(a, square(200, 200, 10)) == 0.0
+    # a square inside another: 10^2 / 40^2
+    assert region_iou(square(20, 20, 10), a) == pytest.approx(100 / 1600)
+    # a concave L shape (three 10 x 10 cells) against the square holding it (four cells), and against one
+    # cell-sized square over its notch and one cell: 100 of 300 + 100 - 100
+    L = np.array([[0, 0], [20, 0], [20, 10], [10, 10], [10, 20], [0, 20]], dtype=np.float64)
+    assert region_iou(L, square(0, 0, 20)) == pytest.approx(0.75)
+    assert region_iou(L, np.array([[5, 5], [15, 5], [15, 15], [5, 15]], dtype=np.float64)) == pytest.approx(75 / (300 + 100 - 75))
+    # a square turned 45 degrees inside an axis-aligned one: the diamond's area, half the square's
+    diamond = np.array([[20, 0], [40, 20], [20, 40], [0, 20]], dtype=np.float64)
+    assert region_iou(diamond, square(0, 0, 40)) == pytest.approx(0.5)
+
+
+def test_rbox_corners_follow_opencv_and_clockwise_degrees():
+    c = rbox_corners([100, 50, 40, 20, 90])  # turned a quarter: 20 wide along x, 40 tall along y
+    assert c[:, 0].max() - c[:, 0].min() == pytest.approx(20) and c[:, 1].max() - c[:, 1].min() == pytest.approx(40)
+    assert c.mean(0) == pytest.approx([100, 50])
+    # 30 degrees clockwise in the image (y down): the long side's direction is (cos 30, sin 30)
+    c = rbox_corners([0, 0, 40, 4, 30])
+    edges = np.diff(np.concatenate((c, c[:1])), axis=0)
+    long = edges[np.argmax(np.linalg.norm(edges, axis=1))]
+    assert abs(math.degrees(math.atan2(long[1], long[0])) % 180 - 30) < 1e-4
+
+
+def test_enclosing_rbox_of_a_rotated_rectangle_is_itself():
+    rect = [320.0, 240.0, 80.0, 30.0, 25.0]
+    box = enclosing_rbox(rbox_corners(rect))
+    assert box[2] * box[3] == pytest.approx(80 * 30, rel=1e-3)
+    assert region_iou(rbox_corners(box), rbox_corners(rect)) == pytest.approx(1.0, abs=1e-4)
+
+
+def test_scoring_counts_matches_once_and_ap_by_hand():
+    gt = [np.array([[50, 50, 40, 40, 0], [200, 200, 40, 40, 0]]), np.array([[100, 100, 30, 30, 0]])]
+    det = [
+        # a perfect match (0.9), a duplicate of it (0.8: a false positive), a miss of nobody (0.3)
+        ([rbox_corners(gt[0][0]), rbox_corners(gt[0][0]), square(400, 400, 10)], [0.9, 0.8, 0.3]),
+        # the second image's person at IoU 1/3 (shifted by half): below 0.5, a false positive (0.7)
+        ([rbox_corners([115, 100, 30, 30, 0])], [0.7]),
+    ]
+    m = score_against_rboxes(det, gt)
+    assert m["people"] == 3 and m["detections"] == 4 and m["true_positives"] == 1
+    assert m["precision"] == pytest.approx(0.25) and m["recall"] == pytest.approx(1 / 3)
+    # ranked 0.9 (tp), 0.8, 0.7, 0.3: precision 1 up to recall 1/3, nothing beyond -> 34 of 101 points
+    assert m["ap50"] == pytest.approx(34 / 101)
+    assert m["matched_iou"] == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="same images"):
+        score_against_rboxes(det[:1], gt)
+
+
+def write(tmp_path, data, name="ann.json"):
+    path = tmp_path / name
+    path.write_text(data if isinstance(data, str) else json.dumps(data))
+    return path
+
+
+GOOD = {"images": [{"id": 1, "file_name": "a.jpg", "width": 100, "height": 80}, {"id": "b", "file_name": "b.jpg", "width": 100, "height": 80}],
+        "annotations": [{"image_id": 1, "bbox": [10, 20, 5, 8, -12.5], "category_id": 1},
+                        {"image_id": 1, "bbox": [1, 2, 3, 4, 0], "category_id": 2},
+                        {"image_id": "b", "bbox": [50, 40, 10, 20, 90], "category_id": 1, "iscrowd": 1}],
+        "categories": [{"id": 1, "name": "person"}]}
+
+
+def test_load_rbox_annotations(tmp_path):
+    images = load_rbox_annotations(write(tmp_path, GOOD))
+    assert [i.file_name for i in images] == ["a.jpg", "b.jpg"] and (images[0].width, images[0].height) == (100, 80)
+    assert images[0].rboxes.tolist() == [[10, 20, 5, 8, -12.5]]  # other categories and crowds are left out
+    assert images[1].rboxes.shape == (0, 5)
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda d: d.pop("images"), "'images' and 'annotations'"),
+    (lambda d: d["images"][0].pop("width"), r"images\[0\]: needs id"),
+    (lambda d: d["images"].append(dict(d["images"][0])), "used twice"),
+    (lambda d: d["annotations"][0].update(image_id=9), "not among the images"),
+    (lambda d: d["annotations"][0].update(bbox=[1, 2, 3]), r"annotations\[0\]: bbox must be"),
+    (lambda d: d["annotations"][0].update(bbox=[1, 2, float("nan"), 4, 0]), "finite number"),
+    (lambda d: d["annotations"][0].update(bbox=[1, 2, -3, 4, 0]), "positive"),
+])
+def test_bad_rbox_annotations_name_the_entry(tmp_path, change, message):
+    data = json.loads(json.dumps(GOOD))
+    change(data)
+    text = json.dumps(data).replace("NaN", "NaN")
+    with pytest.raises(RBoxError, match=message):
+        load_rbox_annotations(write(tmp_path, text))
+
+
+def test_unreadable_rbox_files(tmp_path):
+    with pytest.raises(FileNotFoundError, match="missing.json"):
+        load_rbox_annotations(tmp_path / "missing.json")
+    with pytest.raises(RBoxError, match="not valid JSON"):
+        load_rbox_annotations(write(tmp_path, "{'images': ["))
+    with pytest.raises(RBoxError, match="nested too deeply"):
+        load_rbox_annotations(write(tmp_path, "[" * 100_000 + "]" * 100_000))
