@@ -52,7 +52,7 @@ def training_parser(description: str, *, default_preset: str = "quick", unwarp: 
     short.add_argument("--pretrain", type=int, default=None, help="expert.pretrain_updates on the demonstrations (DQfD)")
     short.add_argument("--guided", type=float, default=None, help="expert.guided: initial probability of guided exploration")
     short.add_argument("--margin", type=float, default=None, help="loss.expert_margin: weight of the expert margin loss")
-    short.add_argument("--crop-mode", default=None, choices=("enclosing", "rectified"), help="env.crop_mode")
+    short.add_argument("--crop-mode", default=None, choices=("enclosing", "rectified"), help="env.crop_mode (default: the preset's)")
     short.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
                        help="set any config field (FIELD or SECTION.FIELD, see below), e.g. --set lr=1e-4; repeatable")
     p.add_argument("--eval-images", type=int, default=0, help="final evaluation on the first N test images (0: all)")

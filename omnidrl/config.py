@@ -343,7 +343,7 @@ def add_config_arguments(parser: argparse.ArgumentParser, base: Config) -> None:
         for f in dataclasses.fields(cls):
             value = getattr(getattr(base, section), f.name)
             shown = ",".join(map(str, value)) if isinstance(value, tuple) else value
-            group.add_argument(f"--{section}.{f.name}", dest=f"config:{section}.{f.name}", default=None, metavar="V",
+            group.add_argument(f"--{section}.{f.name}", dest=f"config:{section}.{f.name}", default=argparse.SUPPRESS, metavar="V",
                                help=f"{f.metadata.get('help', '')} [{shown}]".replace("%", "%%"))
 
 

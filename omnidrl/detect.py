@@ -181,7 +181,8 @@ class Detector:
         if self.scorer is None:
             return torch.sigmoid(confidence.nan_to_num(0.0))
         frames = env.data_images.to(torch.float32)
-        crops, _ = env.crop(boxes.to(env.device, torch.float32), frames, images.to(env.device))
+        idx = images.to(env.device)
+        crops, _ = env.crop(boxes.to(env.device, torch.float32), frames, idx, idx)
         td = TensorDict({"pixels": crops.clamp_(0, 255).add_(0.5).to(torch.uint8)}, batch_size=[boxes.shape[0]], device=env.device)
         self.net_evals += boxes.shape[0]
         return self.scorer(td).reshape(-1).float().cpu()

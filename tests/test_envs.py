@@ -749,3 +749,39 @@ def test_training_starts_prefer_starts_holding_a_person(cam):
         # the jitter keeps the start within half a sector of its test start's azimuth
         d = td["box"][:, 1].double() - starts[td["start_index"], 1]
         assert (torch.atan2(torch.sin(d), torch.cos(d)).abs() <= torch.pi / starts.shape[0] + 1e-5).all()
+
+
+# ---------------------------------------------------------------------- several cameras in one env
+def test_an_env_with_a_camera_per_image_matches_one_env_per_camera(cam):
+    """Two calibrations (the catadioptric test camera and a ceiling fisheye 2.6 m up): every
+    image's IoUs, crops, bounds and move validity are those of an env holding its camera alone."""
+    from omnidrl.ocam import OCamCamera
+
+    rho = torch.linspace(0, 80, 200, dtype=F64)
+    theta = (math.pi / 2) * rho / 80  # equidistant, 180 degrees across the image circle
+    f = torch.where(rho > 0, -rho / torch.tan(theta.clamp_min(1e-9)), torch.full_like(rho, -160 / math.pi))
+    pol = torch.linalg.lstsq(torch.stack([(rho / 80) ** k for k in range(7)], -1), f[:, None] / 80).solution[:, 0] * 80 ** (1 - torch.arange(7.0, dtype=F64))
+    fisheye = OCamCamera.from_ocamcalib(pol.tolist(), None, xc=79.5, yc=79.5, width=SIZE, height=SIZE, camera_from_world=look_down_pose(2.6))
+    people = [[PERSON], [OTHER, PERSON], [OTHER]]
+    images, gt, valid = dataset(cam, people)
+    index = torch.tensor([0, 1, 1])
+    options = dict(num_envs=3, crop_size=24, mode="eval", crop_mode="rectified", history_length=0, box_features=False)
+    both = OmniDetectionEnv([cam, fisheye], images, gt, valid, camera_index=index, **options)
+    both.set_eval_pairs(torch.tensor([[0, 1], [1, 1], [2, 1]]))  # slot i: image i from start 1
+    td = both.reset()
+    for k, single_cam in enumerate((cam, fisheye)):
+        rows = (index == k).nonzero().flatten()
+        alone = OmniDetectionEnv(single_cam, images[rows], gt[rows], valid[rows], **{**options, "num_envs": len(rows)})
+        alone.set_eval_pairs(torch.stack((torch.arange(len(rows)), torch.ones(len(rows), dtype=torch.long)), -1))
+        ref = alone.reset()
+        slots = rows
+        torch.testing.assert_close(td["iou"][slots], ref["iou"])
+        torch.testing.assert_close(td["crop_bounds"][slots], ref["crop_bounds"])
+        assert torch.equal(td["pixels"][slots], ref["pixels"])
+        moved = both.apply_action(td["box"], torch.zeros(3, dtype=torch.long))
+        torch.testing.assert_close(moved[slots], alone.apply_action(ref["box"], torch.zeros(len(rows), dtype=torch.long)))
+    assert both.camera_of(2) is both.cameras[1]
+    with pytest.raises(ValueError, match="holds 2 cameras"):
+        both.camera
+    with pytest.raises(ValueError, match="camera_index"):
+        OmniDetectionEnv([cam, fisheye], images, gt, valid, camera_index=torch.tensor([0, 2, 1]), **options)

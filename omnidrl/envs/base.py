@@ -226,8 +226,9 @@ class BoxSearchEnv(EnvBase):
         """(n, D) random training start boxes (drawn with ``self.rng``)."""
         raise NotImplementedError
 
-    def apply_action(self, box: Tensor, action: Tensor) -> Tensor:
-        """Boxes (..., D) after move ``action`` (...) (the trigger leaves them unchanged), kept valid."""
+    def apply_action(self, box: Tensor, action: Tensor, slots: Tensor | None = None) -> Tensor:
+        """Boxes (n, ..., D) after move ``action`` (n, ...) (the trigger leaves them unchanged), kept
+        valid; row i belongs to slot ``slots[i]`` (default: slot i)."""
         raise NotImplementedError
 
     def image_overlap(self, box: Tensor, image_idx: Tensor) -> tuple[Tensor, Tensor]:
@@ -258,10 +259,12 @@ class BoxSearchEnv(EnvBase):
         """IoU (len(slots), ..., P) of boxes (len(slots), ..., D) with every person of those slots' images."""
         return self.pairwise_overlap(box, slots)[0]
 
-    def crop(self, box: Tensor, images: Tensor, slots: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    def crop(self, box: Tensor, images: Tensor, slots: Tensor | None = None,
+             image_idx: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """The crops (n, 3, S, S) float in [0, 255] of boxes (n, D) in float images (n, 3, H, W),
         and their pixel bounds (n, 4). With ``slots`` (n,), box ``i`` is cropped from
-        ``images[slots[i]]`` (see :func:`sample_grid`)."""
+        ``images[slots[i]]`` (see :func:`sample_grid`); ``image_idx`` (n,) names each box's
+        dataset image (environments with one camera per image need it)."""
         raise NotImplementedError
 
     def normalise_box(self, box: Tensor) -> Tensor:
@@ -394,7 +397,7 @@ class BoxSearchEnv(EnvBase):
         every = slots is None
         idx_slots = torch.arange(self.num_envs, device=self.device) if every else slots
         box = self.box if every else self.box[slots]
-        crops, bounds = self.crop(box, self.images_float, None if every else slots)
+        crops, bounds = self.crop(box, self.images_float, None if every else slots, self.image_index[idx_slots])
         if target is None:
             target = self._target(box, idx_slots)
         iou, idx, coverage = target
@@ -495,7 +498,7 @@ class BoxSearchEnv(EnvBase):
         slots = torch.arange(self.num_envs, device=self.device)
         old_iou = self._current_iou
         trigger = action == TRIGGER
-        new_box = self.apply_action(self.box, action)
+        new_box = self.apply_action(self.box, action, slots)
         if self.no_undo:
             forbidden = self._forbidden(action)
             new_box = torch.where(forbidden[:, None], self.box, new_box)

@@ -177,7 +177,7 @@ class ImageBoxEnv(BoxSearchEnv):
         y = torch.minimum(torch.maximum(box[..., 1], h / 2), H - h / 2)
         return torch.stack((x, y, w, h), -1)
 
-    def apply_action(self, box: Tensor, action: Tensor) -> Tensor:
+    def apply_action(self, box: Tensor, action: Tensor, slots: Tensor | None = None) -> Tensor:
         a = self.step_fraction
         x, y, w, h = box.unbind(-1)
         one = torch.ones_like(x)
@@ -215,7 +215,7 @@ class ImageBoxEnv(BoxSearchEnv):
         union = w * h + gt_area - inter
         return inter / union.clamp_min(1e-6), (inter / gt_area.clamp_min(1e-6)).clamp_max(1.0)
 
-    def crop(self, box: Tensor, images: Tensor, slots: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    def crop(self, box: Tensor, images: Tensor, slots: Tensor | None = None, image_idx: Tensor | None = None) -> tuple[Tensor, Tensor]:
         x, y, w, h = box.unbind(-1)
         u0, v0 = (x - w / 2).clamp_min(0), (y - h / 2).clamp_min(0)
         u1, v1 = (x + w / 2).clamp_max(self.image_width - 1), (y + h / 2).clamp_max(self.image_height - 1)

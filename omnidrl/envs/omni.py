@@ -58,7 +58,9 @@ class OmniDetectionEnv(BoxSearchEnv):
     """Batched TorchRL environment over world boxes (ρ, β, z, w, h); see the module docstring.
 
     Args:
-        camera: the dataset's calibration (one camera for all images).
+        camera: the dataset's calibration: one camera for all images, or a sequence of
+            cameras with ``camera_index`` (M,) naming each image's (several calibrations in
+            one environment: boxes, IoUs, crops and validity are then computed per camera).
         images, gt_boxes, gt_valid: see :class:`~omnidrl.envs.base.BoxSearchEnv`
             (``gt_boxes`` are world boxes (M, P, 5)).
         crop_mode: ``"enclosing"`` or ``"rectified"``.
@@ -85,11 +87,12 @@ class OmniDetectionEnv(BoxSearchEnv):
 
     def __init__(
         self,
-        camera: CameraModel,
+        camera: CameraModel | Sequence[CameraModel],
         images: Tensor,
         gt_boxes: Tensor,
         gt_valid: Tensor,
         *,
+        camera_index: Tensor | None = None,
         crop_mode: str = "enclosing",
         crop_context: float = 0.0,
         rho_bounds: Sequence[float] = (0.3, 8.0),
@@ -105,8 +108,18 @@ class OmniDetectionEnv(BoxSearchEnv):
         max_angular_width: float = math.radians(150),
         **kwargs,
     ) -> None:
-        if not isinstance(camera, CameraModel):
-            raise TypeError(f"camera must be a camera model (UnifiedCamera, OCamCamera), got {type(camera).__name__}")
+        cameras = [camera] if isinstance(camera, CameraModel) else list(camera)
+        if not cameras or not all(isinstance(c, CameraModel) for c in cameras):
+            raise TypeError(f"camera must be a camera model (UnifiedCamera, OCamCamera) or a sequence of them, got {camera!r:.80}")
+        if len(cameras) > 1 or camera_index is not None:
+            camera_index = torch.as_tensor(camera_index if camera_index is not None else [], dtype=torch.long)
+            if camera_index.shape != images.shape[:1] or (camera_index < 0).any() or (camera_index >= len(cameras)).any():
+                raise ValueError(f"camera_index must be ({images.shape[0]},) indices into the {len(cameras)} cameras, "
+                                 f"got shape {tuple(camera_index.shape)}")
+        camera = cameras[0]
+        for c in cameras[1:]:
+            if tuple(c.image_size) != tuple(camera.image_size):
+                raise ValueError(f"all cameras must have one image size, got {tuple(camera.image_size)} and {tuple(c.image_size)}")
         if crop_mode not in ("enclosing", "rectified"):
             raise ValueError(f"crop_mode must be 'enclosing' or 'rectified', got {crop_mode!r}")
         if not (math.isfinite(crop_context) and 0 <= crop_context <= 1):
@@ -131,7 +144,8 @@ class OmniDetectionEnv(BoxSearchEnv):
         self._gt_areas: Tensor | None = None
         self.max_angular_width = max_angular_width
         device = kwargs.get("device", "cpu")
-        self.camera = camera.to(device=device, dtype=torch.float32)
+        self.cameras = [c.to(device=device, dtype=torch.float32) for c in cameras]
+        self.camera_index = None if len(cameras) == 1 else camera_index.to(device)
         self._starts = torch.stack(
             [
                 torch.full((num_starts,), float(start_rho)),
@@ -152,7 +166,37 @@ class OmniDetectionEnv(BoxSearchEnv):
     def from_dataset(cls, dataset, **kwargs) -> "OmniDetectionEnv":
         """An environment over an :class:`~omnidrl.data.OmniDataset` (all its images, loaded to memory)."""
         boxes, valid = dataset.boxes()
-        return cls(dataset.camera, dataset.load_images(), boxes, valid, **kwargs)
+        return cls(dataset.cameras, dataset.load_images(), boxes, valid, camera_index=dataset.camera_index, **kwargs)
+
+    # ------------------------------------------------------------------ cameras
+    @property
+    def camera(self) -> CameraModel:
+        """The environment's camera (float32, on its device); an error when it holds several."""
+        if len(self.cameras) > 1:
+            raise ValueError(f"this environment holds {len(self.cameras)} cameras: use camera_of(image_index)")
+        return self.cameras[0]
+
+    def camera_of(self, image_index: int) -> CameraModel:
+        """The camera of dataset image ``image_index``."""
+        return self.cameras[0] if self.camera_index is None else self.cameras[int(self.camera_index[image_index])]
+
+    def _per_camera(self, image_idx: Tensor | None, fn) -> Tensor:
+        """``fn(camera, rows)`` over the rows of each camera's images, assembled in row order.
+
+        ``image_idx`` (n,) gives each row's dataset image; with one camera ``fn(camera, None)``
+        (all rows) is returned as it is.
+        """
+        if self.camera_index is None:
+            return fn(self.cameras[0], None)
+        owner = self.camera_index[image_idx]
+        out = None
+        for k in owner.unique().tolist():
+            rows = (owner == k).nonzero().flatten()
+            part = fn(self.cameras[k], rows)
+            if out is None:
+                out = part.new_empty((owner.shape[0], *part.shape[1:]))
+            out[rows] = part
+        return out
 
     # ------------------------------------------------------------------ hooks
     def test_starts(self) -> Tensor:
@@ -192,13 +236,29 @@ class OmniDetectionEnv(BoxSearchEnv):
         h = box[..., 4].clamp(*self.h_bounds)
         return torch.stack((rho, beta, torch.zeros_like(rho), w, h), dim=-1)
 
-    def valid_boxes(self, box: Tensor) -> Tensor:
-        """Bool (...): boxes whose corners are all imaged and whose angular width is allowed."""
-        corners_ok = self.camera.visible_world(box_corners(box)).all(-1)
+    def valid_boxes(self, box: Tensor, slots: Tensor | None = None) -> Tensor:
+        """Bool (...): boxes whose corners are all imaged and whose angular width is allowed.
+
+        With several cameras, ``box`` (n, ..., 5) row i is judged by the camera of slot
+        ``slots[i]`` (default: row i is slot i).
+        """
+        corners = box_corners(box)
+        rows = self._slot_images(box, slots)
+        corners_ok = self._per_camera(rows, lambda cam, r: cam.visible_world(corners if r is None else corners[r]).all(-1))
         angular = 2 * torch.atan(box[..., 3] / (2 * box[..., 0]))
         return corners_ok & (angular <= self.max_angular_width)
 
-    def apply_action(self, box: Tensor, action: Tensor) -> Tensor:
+    def _slot_images(self, box: Tensor, slots: Tensor | None) -> Tensor | None:
+        """The dataset image of each row of ``box`` (n, ..., D): that of slot ``slots[i]`` (or slot i)."""
+        if self.camera_index is None:
+            return None
+        if slots is None:
+            if box.shape[0] != self.num_envs:
+                raise ValueError(f"with several cameras, boxes of {box.shape[0]} rows need the slots they belong to")
+            slots = torch.arange(self.num_envs, device=box.device)
+        return self.image_index[slots]
+
+    def apply_action(self, box: Tensor, action: Tensor, slots: Tensor | None = None) -> Tensor:
         a = self.step_fraction
         rho, beta, z, w, h = box.unbind(-1)
         dbeta = 2 * torch.atan(w / (2 * rho))
@@ -215,7 +275,7 @@ class OmniDetectionEnv(BoxSearchEnv):
             dim=-1,
         )
         new = self._clamp(new)
-        ok = self.valid_boxes(new) & (kind < 4)
+        ok = self.valid_boxes(new, slots) & (kind < 4)
         return torch.where(ok[..., None], new, box)
 
     @property
@@ -223,7 +283,9 @@ class OmniDetectionEnv(BoxSearchEnv):
         """(M, P) the pixel area of every ground-truth box's region, computed once (0 for padding)."""
         if self._gt_areas is None:
             boxes = torch.where(self.data_valid[..., None], self.data_boxes, self._starts[0].to(self.data_boxes))
-            self._gt_areas = torch.where(self.data_valid, box_outline_area(self.camera, boxes), 0.0)
+            images = torch.arange(boxes.shape[0], device=boxes.device)
+            area = self._per_camera(images, lambda cam, r: box_outline_area(cam, boxes if r is None else boxes[r]))
+            self._gt_areas = torch.where(self.data_valid, area, 0.0)
         return self._gt_areas
 
     def image_overlap(self, box: Tensor, image_idx: Tensor) -> tuple[Tensor, Tensor]:
@@ -231,13 +293,25 @@ class OmniDetectionEnv(BoxSearchEnv):
         extra = box.ndim - 2
         gt = gt.reshape(gt.shape[0], *([1] * extra), *gt.shape[1:])
         area = self.gt_areas[image_idx].reshape(gt.shape[:-1])
-        inter, area_box, area_gt = box_overlap(self.camera, box.unsqueeze(-2), gt, area_b=area)
+        a = box.unsqueeze(-2)
+
+        def overlap(cam, r):
+            pick = (lambda t: t) if r is None else (lambda t: t[r])
+            return torch.stack(box_overlap(cam, pick(a), pick(gt), area_b=pick(area)))
+
+        inter, area_box, area_gt = self._per_camera(image_idx, lambda cam, r: overlap(cam, r).movedim(0, -1)).unbind(-1)
         iou = inter / (area_box + area_gt - inter).clamp_min(1e-12)
         return iou, inter / area_gt.clamp_min(1e-12)
 
-    def crop(self, box: Tensor, images: Tensor, slots: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    def crop(self, box: Tensor, images: Tensor, slots: Tensor | None = None,
+             image_idx: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """See :meth:`BoxSearchEnv.crop`; with several cameras, ``image_idx`` (n,) names each box's
+        dataset image (whose camera projects it)."""
         s = self.crop_size
-        bounds = box_image_bounds(self.camera, box)
+        if self.camera_index is not None and image_idx is None:
+            raise ValueError("with several cameras, crop needs the dataset image (image_idx) of each box")
+        pick = lambda t, r: t if r is None else t[r]  # noqa: E731
+        bounds = self._per_camera(image_idx, lambda cam, r: box_image_bounds(cam, pick(box, r)))
         c = self.crop_context
         if self.crop_mode == "enclosing":
             u0, v0 = bounds[:, 0], bounds[:, 1]
@@ -255,14 +329,16 @@ class OmniDetectionEnv(BoxSearchEnv):
         left = top_left[:, None] + t[None, :, None] * (bottom_left - top_left)[:, None]  # (N, s, 3)
         right = top_right[:, None] + t[None, :, None] * (bottom_right - top_right)[:, None]
         points = left[:, :, None] + t[None, None, :, None] * (right - left)[:, :, None]  # (N, s, s, 3)
-        pix = self.camera.project_world(points)
-        if c:  # context beyond the field of view samples black
-            seen = self.camera.visible_world(points) & torch.isfinite(pix).all(-1)
-            pix = torch.where(seen[..., None], pix, torch.full_like(pix, -1e4))
-        grid = torch.stack(
-            (2 * pix[..., 0] / (self.camera.width - 1) - 1, 2 * pix[..., 1] / (self.camera.height - 1) - 1), dim=-1
-        )
-        return sample_grid(images, grid, slots, self.crop_backend), bounds
+
+        def grid(cam, r):
+            pts = pick(points, r)
+            pix = cam.project_world(pts)
+            if c:  # context beyond the field of view samples black
+                seen = cam.visible_world(pts) & torch.isfinite(pix).all(-1)
+                pix = torch.where(seen[..., None], pix, torch.full_like(pix, -1e4))
+            return torch.stack((2 * pix[..., 0] / (cam.width - 1) - 1, 2 * pix[..., 1] / (cam.height - 1) - 1), dim=-1)
+
+        return sample_grid(images, self._per_camera(image_idx, grid), slots, self.crop_backend), bounds
 
     def normalise_box(self, box: Tensor) -> Tensor:
         norm = lambda x, b: 2 * (x - b[0]) / (b[1] - b[0]) - 1  # noqa: E731
@@ -279,7 +355,7 @@ class OmniDetectionEnv(BoxSearchEnv):
 
     def inhibit(self, slots: Tensor, box: Tensor) -> None:
         images = self.images  # brought up to date before blacking out
-        mask = box_mask(self.camera, box)  # (n, H, W)
+        mask = self._per_camera(self.image_index[slots], lambda cam, r: box_mask(cam, box if r is None else box[r]))  # (n, H, W)
         for slot, m in zip(slots.tolist(), mask):
             images[slot][:, m] = 0
             self.images_float[slot][:, m] = 0.0

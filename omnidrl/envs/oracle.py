@@ -58,8 +58,8 @@ class GreedyIoUPolicy(TensorDictModuleBase):
             raise ValueError(f"GreedyIoUPolicy needs the env's batch ({env.num_envs},), got box of shape {tuple(box.shape)}")
         n = box.shape[0]
         moves = torch.arange(TRIGGER, device=box.device)
-        candidates = env.apply_action(box[:, None, :].expand(n, TRIGGER, box.shape[-1]), moves.expand(n, TRIGGER))
         slots = torch.arange(n, device=box.device)
+        candidates = env.apply_action(box[:, None, :].expand(n, TRIGGER, box.shape[-1]), moves.expand(n, TRIGGER), slots)
         iou = env.pairwise_iou(candidates, slots)  # (n, 8, P)
         usable = (env.data_valid[env.image_index] & ~env.found)[:, None, :]
         gains = torch.where(usable, iou, torch.full_like(iou, -1.0)).amax(-1).clamp_min(0.0)  # (n, 8)
@@ -89,6 +89,7 @@ class GreedyIoUPolicy(TensorDictModuleBase):
         second = env.apply_action(
             first[:, :, None, :].expand(m, TRIGGER, TRIGGER, d),
             torch.arange(TRIGGER, device=first.device).expand(m, TRIGGER, TRIGGER),
+            s,
         )
         iou = env.pairwise_iou(second.reshape(m, TRIGGER * TRIGGER, d), s)  # (m, 64, P)
         iou = torch.where(usable[stuck], iou, torch.full_like(iou, -1.0)).amax(-1).clamp_min(0.0)
