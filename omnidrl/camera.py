@@ -279,6 +279,26 @@ class UnifiedCamera(PosedCamera):
         conv = lambda t: t.to(device=device, dtype=dtype or t.dtype)  # noqa: E731
         return UnifiedCamera(conv(self.K), conv(self.D), conv(self.xi), self.image_size, conv(self.camera_from_world))
 
+    def scaled(self, factor: float) -> "UnifiedCamera":
+        """The same camera for images resized by ``factor`` (sizes rounded; pixel centres kept).
+
+        Pixel ``(u, v)`` goes to ``(sx (u + 0.5) − 0.5, sy (v + 0.5) − 0.5)`` with the actual
+        per-axis factors ``sx = new width / width``, ``sy = new height / height``: K's rows
+        scale by them (``fx, s, cx`` by sx; ``fy, cy`` by sy) and the principal point moves by
+        ``(sx − 1) / 2``, ``(sy − 1) / 2``.
+        """
+        if not isinstance(factor, (int, float)) or isinstance(factor, bool) or not math.isfinite(factor) or factor <= 0:
+            raise ValueError(f"factor must be a positive number, got {factor!r}")
+        width, height = max(1, round(self.width * factor)), max(1, round(self.height * factor))
+        sx, sy = width / self.width, height / self.height
+        K = self.K.clone()
+        K[0] *= sx
+        K[1] *= sy
+        K[0, 2] += (sx - 1) / 2
+        K[1, 2] += (sy - 1) / 2
+        K[2, 2] = 1.0
+        return UnifiedCamera(K, self.D.clone(), self.xi.clone(), (width, height), self.camera_from_world.clone())
+
     @property
     def dtype(self) -> torch.dtype:
         return self.K.dtype

@@ -68,13 +68,24 @@ class Detection:
         rho, beta = self.box[0], self.box[1]
         return rho * math.cos(beta), rho * math.sin(beta)
 
-    def to_json(self) -> dict:
+    def image_outline(self, scale: tuple[float, float] = (1.0, 1.0)) -> np.ndarray:
+        """The outline (L, 2) in the pixels of frames ``1 / scale`` times the searched size (pixel centres kept)."""
+        sx, sy = scale
+        return (self.outline + 0.5) / np.array([sx, sy]) - 0.5
+
+    def to_json(self, scale: tuple[float, float] = (1.0, 1.0)) -> dict:
+        """The detection as plain data; ``outline`` and ``rbox`` (the rotated rectangle enclosing
+        it, ``[cx, cy, w, h, angle]`` in OpenCV's convention, degrees clockwise) in the pixels of
+        frames ``1 / scale`` times the size searched (see :meth:`image_outline`)."""
+        from .rbox import enclosing_rbox
+
         x, y = self.position
         rho, beta, z, w, h = self.box
+        outline = self.image_outline(scale)
         return {
             "x": round(x, 4), "y": round(y, 4), "rho": round(rho, 4), "beta": round(beta, 5), "z": round(z, 4),
             "width": round(w, 4), "height": round(h, 4), "score": round(self.score, 5), "round": self.search_round,
-            "outline": np.round(self.outline, 2).tolist(),
+            "outline": np.round(outline, 2).tolist(), "rbox": [round(v, 2) for v in enclosing_rbox(outline)],
         }
 
 

@@ -32,6 +32,7 @@ from omnidrl.evaluation import multi_person_metrics
 from omnidrl.geometry import box_iou
 from omnidrl.logging import RerunLogger, detection_blueprint
 from omnidrl.ocam import load_camera
+from omnidrl.rbox import load_rbox_annotations, score_against_rboxes
 from omnidrl.run import check_writable_folder
 from omnidrl.io import write_json
 
@@ -45,6 +46,11 @@ def parse_args(argv) -> argparse.Namespace:
     p.add_argument("--calibration", help="the camera's calibration: YAML (omnidrl / OpenCV omnidir) or OCamCalib calib_results.txt; needed with --input")
     p.add_argument("--split", default="test", help="with --data: the split to use ('all' for every image)")
     p.add_argument("--images", type=int, default=0, help="only the first N frames (0: all)")
+    p.add_argument("--scale", type=float, default=1.0, help="search frames resized by this factor (the calibration "
+                   "scaled alike); outlines are reported in the input's pixels")
+    p.add_argument("--rbox-annotations", default=None, metavar="FILE",
+                   help="with --input: score against rotated-box annotations (CEPDOF/HABBOF/WEPDTOF COCO-like JSON), "
+                        "frames matched by file name")
     p.add_argument("--out", default=None, help="output folder (default logs/detect-<input name>-<hash of its path>)")
     p.add_argument("--overwrite", action="store_true", help="replace the results already in --out")
     p.add_argument("--batch", type=int, default=8, help="frames searched at once")
@@ -66,6 +72,10 @@ def parse_args(argv) -> argparse.Namespace:
             p.error(f"--{name} must be >= 1")
     if args.images < 0 or args.threads < 0:
         p.error("--images and --threads must be >= 0")
+    if not (0 < args.scale <= 4):
+        p.error(f"--scale must be in (0, 4], got {args.scale}")
+    if args.rbox_annotations and not args.input:
+        p.error("--rbox-annotations goes with --input (the annotated frames)")
     return args
 
 
@@ -99,6 +109,16 @@ def default_out(args) -> Path:
 RESULT_FILES = ("detections.jsonl", "metrics.json", "detections.rrd")
 
 
+def resize(frame: torch.Tensor, camera) -> torch.Tensor:
+    """A (3, H, W) uint8 frame resized to ``camera``'s size (area averaging when shrinking)."""
+    import cv2
+
+    h, w = frame.shape[-2:]
+    interp = cv2.INTER_AREA if camera.width < w else cv2.INTER_LINEAR
+    out = cv2.resize(frame.permute(1, 2, 0).numpy(), (camera.width, camera.height), interpolation=interp)
+    return torch.from_numpy(out).permute(2, 0, 1).contiguous()
+
+
 def main(argv=None) -> dict:
     args = parse_args(argv)
     if args.threads:
@@ -111,19 +131,23 @@ def main(argv=None) -> dict:
         if held and not args.overwrite:
             raise ValueError(f"{out} already holds results ({', '.join(held)}): choose another --out or pass --overwrite")
 
-    # the camera, the frames, and (for a dataset) the people to score against
-    truth = None
+    # the camera, the frames, and (for a dataset or rotated-box annotations) the people to score against
+    truth = rboxes = None
     try:
         if args.data:
             camera, frames, truth, total = dataset_frames(args.data, args.split, show)
         else:
             camera = load_camera(args.calibration)
             frames, total = read_frames(args.input), None
-        detector = Detector.from_checkpoint(args.checkpoint, camera, device=args.device, rounds=args.rounds,
+        if args.rbox_annotations:
+            rboxes = {Path(a.file_name).name: a for a in load_rbox_annotations(args.rbox_annotations)}
+        search_camera = camera.scaled(args.scale) if args.scale != 1 else camera
+        detector = Detector.from_checkpoint(args.checkpoint, search_camera, device=args.device, rounds=args.rounds,
                                             merge_iou=args.merge_iou, select_threshold=args.select_threshold,
                                             min_score=args.min_score, num_envs=min(64, 6 * args.batch))
     except (FileNotFoundError, ValueError, CalibrationError) as exc:
         sys.exit(f"error: {exc}")
+    scale = (search_camera.width / camera.width, search_camera.height / camera.height)
     if args.images:
         frames, total = islice(frames, args.images), min(total or args.images, args.images)
 
@@ -132,8 +156,9 @@ def main(argv=None) -> dict:
     if not args.no_record:
         logger = RerunLogger(out.name, out.parent, spawn=args.rerun_spawn, connect=args.rerun_connect,
                              file_name="detections.rrd", blueprint=detection_blueprint())
-    iou_camera = camera.to("cpu", torch.float64)
+    iou_camera = search_camera.to("cpu", torch.float64)
     results, scored_truth, failed, people, start = [], [], [], 0, time.perf_counter()
+    outlines, annotated = [], []  # with --rbox-annotations: each annotated frame's outlines and scores, and its people
     done = 0
     bar = tqdm(total=total, desc="detecting", unit="frame", disable=not show)
     status = 0
@@ -142,8 +167,11 @@ def main(argv=None) -> dict:
         nonlocal people, done
         images = torch.stack([f for _, _, f in batch])
         for (index, name, image), dets in zip(batch, detector.detect(images)):
-            jsonl.write(json.dumps({"frame": index, "source": name, "detections": [d.to_json() for d in dets]}) + "\n")
+            jsonl.write(json.dumps({"frame": index, "source": name, "detections": [d.to_json(scale) for d in dets]}) + "\n")
             jsonl.flush()
+            if rboxes is not None and Path(name).name in rboxes:
+                outlines.append(([d.image_outline(scale) for d in dets], [d.score for d in dets]))
+                annotated.append(rboxes[Path(name).name].rboxes)
             boxes = torch.tensor([d.box for d in dets], dtype=torch.float64).reshape(-1, 5)
             scores = torch.tensor([d.score for d in dets], dtype=torch.float64)
             results.append((boxes, scores))
@@ -151,7 +179,7 @@ def main(argv=None) -> dict:
             if gt is not None:
                 scored_truth.append(gt)
             if logger is not None:
-                logger.log_detections(index, image, camera, boxes, scores.tolist(), name=name, gt_boxes=gt)
+                logger.log_detections(index, image, search_camera, boxes, scores.tolist(), name=name, gt_boxes=gt)
             people += len(dets)
             done += 1
         bar.set_postfix(people=people, failed=len(failed))
@@ -169,6 +197,8 @@ def main(argv=None) -> dict:
                     print(f"error: {problem}", file=sys.stderr)
                     failed.append({"frame": index, "source": name, "error": str(problem)})
                     continue
+                if search_camera is not camera:
+                    frame = resize(frame, search_camera)
                 pending.append((index, name, frame))
                 if len(pending) == args.batch:
                     search(pending, jsonl)
@@ -192,6 +222,17 @@ def main(argv=None) -> dict:
         metrics.update(scored)
         print(f"precision {scored['precision']:.3f}  recall {scored['recall']:.3f}  AP50 {scored['ap50']:.3f}  "
               f"({int(scored['true_positives'])} of {int(scored['people'])} people, {int(scored['detections'])} detections)")
+    if rboxes is not None:
+        if not annotated:
+            print(f"error: no frame of {args.input} is named in {args.rbox_annotations}", file=sys.stderr)
+            status = status or 1
+        else:
+            scored = score_against_rboxes(outlines, annotated)
+            metrics["rbox"] = {**scored, "annotations": str(args.rbox_annotations)}
+            print(f"rotated boxes: precision {scored['precision']:.3f}  recall {scored['recall']:.3f}  AP50 {scored['ap50']:.3f}  "
+                  f"matched IoU {scored['matched_iou']:.3f}  ({int(scored['true_positives'])} of {int(scored['people'])} people, "
+                  f"{int(scored['detections'])} detections, {len(annotated)} frames)")
+    metrics.update(scale=args.scale)
     write_json(out / "metrics.json", metrics)
     print(f"{done} frame(s), {people} detection(s), {metrics['frames_per_s']:.2f} frames/s; wrote {out}/detections.jsonl"
           + ("" if args.no_record else ", detections.rrd") + ", metrics.json")

@@ -323,3 +323,33 @@ def test_detect_recipe_as_a_command_prints_no_traceback(workspace):
                          capture_output=True, text=True, timeout=300, env=env, cwd=workspace)
     assert res.returncode != 0 and "Traceback" not in res.stderr
     assert "error: input not found" in res.stderr and "missing.mp4" in res.stderr
+
+
+def test_detect_recipe_scaled_and_scored_against_rotated_boxes(workspace, cam, capsys):
+    """--scale searches smaller frames but reports outlines in the input's pixels (each outline is its
+    world box's outline through the input's calibration); --rbox-annotations scores them."""
+    from omnidrl.rbox import enclosing_rbox
+
+    annotations = {"images": [], "annotations": [], "categories": [{"id": 1, "name": "person"}]}
+    for k in range(3):
+        annotations["images"].append({"id": k, "file_name": f"{k}.png", "width": SIZE, "height": SIZE})
+        for box in PEOPLE[: k + 1]:
+            outline = box_outline(cam, torch.tensor(box, dtype=torch.float64)[None])[0].numpy()
+            annotations["annotations"].append({"image_id": k, "bbox": enclosing_rbox(outline), "category_id": 1})
+    (workspace / "rboxes.json").write_text(json.dumps(annotations))
+    out = workspace / "out-rbox"
+    m = run_detect("--checkpoint", workspace / "multitask-omni.pt", "--input", workspace / "frames", "--calibration",
+                   workspace / "calibration.yaml", "--scale", "0.5", "--rbox-annotations", workspace / "rboxes.json",
+                   "--out", out, "--no-record", "--rounds", "1")
+    assert m["rbox"]["people"] == 6 and m["rbox"]["images"] == 3 and 0 <= m["rbox"]["ap50"] <= 1 and m["scale"] == 0.5
+    lines = [json.loads(line) for line in (out / "detections.jsonl").read_text().splitlines()]
+    dets = [d for ln in lines for d in ln["detections"]]
+    assert dets, "the untrained agent proposes something"
+    for d in dets:
+        box = torch.tensor([d["rho"], d["beta"], d["z"], d["width"], d["height"]], dtype=torch.float64)
+        expected = box_outline(cam, box[None])[0].numpy()
+        assert np.abs(np.asarray(d["outline"])[:-1] - expected).max() < 0.05  # the input's pixels, not the searched ones
+        assert len(d["rbox"]) == 5 and d["rbox"][2] > 0
+    with pytest.raises(SystemExit):
+        run_detect("--checkpoint", workspace / "multitask-omni.pt", "--data", workspace / "data", "--rbox-annotations", "x.json")
+    assert "--rbox-annotations goes with --input" in capsys.readouterr().err
