@@ -35,7 +35,8 @@ def training_parser(description: str, *, default_preset: str = "quick", unwarp: 
     """The options every training recipe takes (``unwarp``: also ``--unwarp``, for the image-domain agent)."""
     p = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--preset", default=default_preset, choices=sorted(PRESETS))
-    p.add_argument("--data", default="synth-921", help="a built-in dataset name or a dataset folder")
+    p.add_argument("--data", default=None, help="a built-in dataset name or a dataset folder (default: the preset's, "
+                   "data.dataset)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="run folder (default logs/<recipe>-<preset>-s<seed>)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
@@ -80,7 +81,10 @@ def parse_training_args(argv, parser: argparse.ArgumentParser) -> tuple[argparse
             overrides["expert.guided"] = (args.guided, min(args.guided, preset.expert.guided[1]))
         overrides.update(config_from_arguments(args))
         overrides.update(parse_overrides(args.overrides))
+        if args.data is not None:
+            overrides["data.dataset"] = args.data
         config = preset.replace(**overrides)
+    args.data = config.data.dataset
     return args, config
 
 

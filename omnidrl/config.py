@@ -3,7 +3,8 @@
 A :class:`Config` holds one frozen section per component a recipe builds:
 
 =============  =====================================================================
-``env``        the environment: crop, observation extras, episode rules
+``data``       the dataset trained and evaluated on (``--data`` overrides it)
+``env``        the environment: crop, observation extras, episode rules, start boxes
 ``network``    the Q-network's (and classifier's) layer sizes
 ``exploration`` Boltzmann temperature (or ε for ε-greedy) and its annealing
 ``buffer``     the replay buffer: size, storage, batch, priorities
@@ -31,6 +32,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 __all__ = [
+    "DataConfig",
     "EnvConfig",
     "NetworkConfig",
     "ExplorationConfig",
@@ -57,6 +59,11 @@ def _f(default, help: str):
 
 
 @dataclass(frozen=True)
+class DataConfig:
+    dataset: str = _f("synth-921", "a built-in dataset name or a dataset folder (the recipes' --data)")
+
+
+@dataclass(frozen=True)
 class EnvConfig:
     crop_size: int = _f(84, "side S of the square crop the networks see (224 in the paper)")
     num_envs: int = _f(16, "training environment slots stepped together")
@@ -69,6 +76,9 @@ class EnvConfig:
     crop_mode: str = _f("enclosing", "world-box crop: 'enclosing' rectangle (the paper) or 'rectified' 3D rectangle")
     crop_context: float = _f(0.0, "context added on every side of a world-box crop, a fraction of the box")
     crop_backend: str = _f("kornia", "crop resampling: 'kornia' (kornia's remap) or 'torch' (grid_sample); same numbers")
+    start_rho: tuple[float, ...] = _f((1.0,), "distances (m) of the test start boxes from the axis, one ring of starts each")
+    start_size: tuple[float, float] = _f((1.6, 2.0), "width and height (m) of the test start boxes")
+    num_starts: int = _f(6, "test start boxes per ring, evenly spaced in azimuth")
 
 
 @dataclass(frozen=True)
@@ -142,6 +152,7 @@ class AugmentConfig:
 
 
 SECTIONS: dict[str, type] = {
+    "data": DataConfig,
     "env": EnvConfig,
     "network": NetworkConfig,
     "exploration": ExplorationConfig,
@@ -170,6 +181,7 @@ class Config:
     """Every setting of a training run, one section per component (see the module docstring)."""
 
     name: str
+    data: DataConfig = DataConfig()
     env: EnvConfig = EnvConfig()
     network: NetworkConfig = NetworkConfig()
     exploration: ExplorationConfig = ExplorationConfig()
@@ -282,27 +294,36 @@ def get_preset(name: str, **overrides) -> Config:
     return PRESETS[name].replace(**overrides) if overrides else PRESETS[name]
 
 
-def _field_default(key: str):
+def _field(key: str):
+    """``(section.field, the dataclass field)`` of a flat or dotted name, or ``(None, None)``."""
     section, _, name = key.rpartition(".")
     section = section or FIELD_SECTION.get(name, "")
     if section not in SECTIONS:
         return None, None
     for f in dataclasses.fields(SECTIONS[section]):
         if f.name == name:
-            return f"{section}.{name}", f.default
+            return f"{section}.{name}", f
     return None, None
+
+
+def _field_default(key: str):
+    dotted, f = _field(key)
+    return dotted, None if f is None else f.default
 
 
 def parse_value(key: str, text: str):
     """``text`` parsed as field ``key``'s type (tuples comma-separated); :class:`ValueError` naming it."""
-    dotted, default = _field_default(key)
+    dotted, f = _field(key)
     if dotted is None:
         raise ValueError(f"unknown config field {key!r}")
+    default = f.default
     try:
         if isinstance(default, bool):
             if text.lower() not in ("true", "false", "1", "0"):
                 raise ValueError(text)
             value: Any = text.lower() in ("true", "1")
+        elif isinstance(default, tuple) and "..." in str(f.type):  # any length: tuple[float, ...]
+            value = tuple(type(default[0])(v) for v in text.split(","))
         elif isinstance(default, tuple):
             value = tuple(type(d)(v) for d, v in zip(default, text.split(",", len(default) - 1)))
             if len(value) != len(default):

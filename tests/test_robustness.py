@@ -149,14 +149,14 @@ def test_sigterm_writes_a_checkpoint_like_ctrl_c(trained, tmp_path):
     proc = subprocess.Popen([sys.executable, str(REPO / "recipes" / "multitask_ddqn.py"), *map(str, args)],
                             cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 300
-    while time.time() < deadline and not (out / "recording.rrd").exists():
+    while time.time() < deadline and not (out / "checkpoint.pt").exists():  # the loop checkpoints every 48 frames
         time.sleep(0.2)
-    time.sleep(3)  # inside the loop by now
+    first = torch.load(out / "checkpoint.pt", weights_only=True)["training"]["frames"]
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=300)
     assert proc.returncode != 0 and "checkpoint written" in err and "--resume" in err and "Traceback" not in err
     state = torch.load(out / "checkpoint.pt", weights_only=True)
-    assert state["training"]["frames"] > 0
+    assert state["training"]["frames"] >= first > 0
 
 
 def test_stale_temporary_files_are_removed_when_a_run_starts(tmp_path):

@@ -30,7 +30,8 @@ def env_options(config: Config, kind: str = "omni") -> dict[str, Any]:
     options = dict(crop_size=e.crop_size, history_length=e.history_length, box_features=e.box_features,
                    max_steps=e.max_steps, no_undo=e.no_undo, reward_iou=e.reward_iou or None, crop_backend=e.crop_backend)
     if kind == "omni":
-        options.update(crop_mode=e.crop_mode, crop_context=e.crop_context)
+        options.update(crop_mode=e.crop_mode, crop_context=e.crop_context, start_rho=e.start_rho, start_size=e.start_size,
+                       num_starts=e.num_starts)
     return options
 
 

@@ -32,9 +32,11 @@ own region then spans the middle 1/(1 + 2c) of the crop. Context outside the ima
 the camera's field of view) is black.
 
 Starts: evaluation uses the paper's test start, ``start_rho`` near the camera centre with
-large fixed ``start_size`` = (w, h) and ``num_starts`` β values evenly covering the circle.
-Training draws those starts jittered (β ± half a sector, ρ, w, h × U(0.8, 1.2)), uniform
-random boxes, or a mix (``train_start``).
+large fixed ``start_size`` = (w, h) and ``num_starts`` β values evenly covering the circle;
+several ``start_rho`` distances give one such ring each (each ring turned by half a sector
+from the one before), for scenes whose people stand far apart from the axis (a ceiling
+camera). Training draws those starts jittered (β ± half a sector, ρ, w, h × U(0.8, 1.2)),
+uniform random boxes, or a mix (``train_start``).
 """
 
 from __future__ import annotations
@@ -67,7 +69,8 @@ class OmniDetectionEnv(BoxSearchEnv):
         crop_context: context around the box in its crop, a fraction of the box's extent per side (0: none).
         rho_bounds, w_bounds, h_bounds: valid ranges (metres) of ρ, w and h.
         random_rho, random_w, random_h: ranges of random training starts.
-        start_rho, start_size, num_starts, start_offset: the test starts.
+        start_rho, start_size, num_starts, start_offset: the test starts (``start_rho``: one
+            distance, or several for several rings of ``num_starts`` starts each).
         max_angular_width: the widest box allowed, radians around the axis.
         **kwargs: the options of :class:`~omnidrl.envs.base.BoxSearchEnv`.
 
@@ -101,7 +104,7 @@ class OmniDetectionEnv(BoxSearchEnv):
         random_rho: Sequence[float] = (0.8, 5.0),
         random_w: Sequence[float] = (0.4, 1.6),
         random_h: Sequence[float] = (1.2, 2.4),
-        start_rho: float = 1.0,
+        start_rho: float | Sequence[float] = 1.0,
         start_size: Sequence[float] = (1.6, 2.0),
         num_starts: int = 6,
         start_offset: float = 0.0,
@@ -137,8 +140,10 @@ class OmniDetectionEnv(BoxSearchEnv):
         self.random_h = parse_bounds("random_h", random_h)
         if num_starts < 1:
             raise ValueError(f"num_starts must be >= 1, got {num_starts}")
-        if len(start_size) != 2 or min(start_size) <= 0 or start_rho <= 0:
-            raise ValueError(f"start_rho must be > 0 and start_size a positive (w, h), got {start_rho}, {start_size}")
+        rings = [float(start_rho)] if isinstance(start_rho, (int, float)) else [float(r) for r in start_rho]
+        if not rings or len(start_size) != 2 or min(start_size) <= 0 or min(rings) <= 0 or not all(map(math.isfinite, rings)):
+            raise ValueError(f"start_rho must be > 0 (one distance or several) and start_size a positive (w, h), "
+                             f"got {start_rho}, {start_size}")
         self.crop_mode = crop_mode
         self.crop_context = float(crop_context)
         self._gt_areas: Tensor | None = None
@@ -146,16 +151,22 @@ class OmniDetectionEnv(BoxSearchEnv):
         device = kwargs.get("device", "cpu")
         self.cameras = [c.to(device=device, dtype=torch.float32) for c in cameras]
         self.camera_index = None if len(cameras) == 1 else camera_index.to(device)
-        self._starts = torch.stack(
-            [
-                torch.full((num_starts,), float(start_rho)),
-                evenly_spaced_angles(num_starts, start_offset),
-                torch.zeros(num_starts),
-                torch.full((num_starts,), float(start_size[0])),
-                torch.full((num_starts,), float(start_size[1])),
-            ],
-            dim=-1,
-        )
+        # one ring of num_starts starts per distance, evenly spaced in azimuth; a ring's azimuths are turned by half
+        # a sector from the previous ring's, so that outer starts lie between inner ones
+        self._starts = torch.cat([
+            torch.stack(
+                [
+                    torch.full((num_starts,), rho),
+                    evenly_spaced_angles(num_starts, start_offset + (k % 2) * math.pi / num_starts),
+                    torch.zeros(num_starts),
+                    torch.full((num_starts,), float(start_size[0])),
+                    torch.full((num_starts,), float(start_size[1])),
+                ],
+                dim=-1,
+            )
+            for k, rho in enumerate(rings)
+        ])
+        self.num_rings = len(rings)
         if gt_boxes.ndim != 3 or gt_boxes.shape[-1] != 5 or gt_valid.shape != gt_boxes.shape[:2]:
             raise ValueError(f"gt_boxes must be (M, P, 5) world boxes with gt_valid (M, P), got {tuple(gt_boxes.shape)} and {tuple(gt_valid.shape)}")
         gt_boxes = gt_boxes.to(torch.float32).clone()
@@ -220,7 +231,7 @@ class OmniDetectionEnv(BoxSearchEnv):
         n = box.shape[0]
         u = torch.rand(n, 4, generator=self.rng).to(box.device)
         out = box.clone()
-        sector = 2 * math.pi / self.num_starts
+        sector = 2 * math.pi * self.num_rings / self.num_starts  # the sector of one ring's start
         out[:, 1] = box[:, 1] + (u[:, 0] - 0.5) * sector
         out[:, 1] = torch.atan2(torch.sin(out[:, 1]), torch.cos(out[:, 1]))
         scale = 0.8 + 0.4 * u[:, 1:]
