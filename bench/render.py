@@ -3,6 +3,8 @@
     python bench/render.py --size 640 --n 20
     python bench/render.py --people 3 5 --save /tmp/render_sample.png
     python bench/render.py --threads 0        # torch's default thread count
+    python bench/render.py --randomise --people 1 4                      # every variety option on
+    python bench/render.py --camera fisheye --randomise --people 1 8 --size 512   # a fisheye on the ceiling
 
 Each image is a fresh scene (sampling included). The first image, which also fills the
 renderer's caches, is not timed. By default torch runs on one thread, as in a data
@@ -23,6 +25,8 @@ import torch
 from tqdm import tqdm
 
 from omnidrl.data import RenderConfig, SceneRenderer, synthetic_camera
+from omnidrl.data.render import ceiling_fields
+from omnidrl.lenses import LENS_LAWS, image_circle_camera
 
 
 def save_png(path: str | os.PathLike, image: torch.Tensor) -> None:
@@ -53,6 +57,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--jpeg", type=int, default=None, metavar="QUALITY", help="add a JPEG round trip")
     parser.add_argument("--seed", type=int, default=0, help="seed of the untimed first image; the timed ones follow")
     parser.add_argument("--save", default=None, metavar="PNG", help="write the first image to this PNG file")
+    parser.add_argument("--randomise", action="store_true", help="every variety option on (RenderConfig.randomised)")
+    parser.add_argument("--camera", choices=("catadioptric", "fisheye"), default="catadioptric")
+    parser.add_argument("--lens", choices=LENS_LAWS, default="equidistant", help="fisheye lens law")
+    parser.add_argument("--fov", type=float, default=190.0, help="fisheye: degrees its image circle spans (default 190)")
+    parser.add_argument("--height", type=float, default=2.8, help="fisheye: metres above the floor (default 2.8)")
     args = parser.parse_args(argv)
     if args.n < 1:
         parser.error(f"--n must be >= 1, got {args.n}")
@@ -62,8 +71,15 @@ def main(argv: list[str] | None = None) -> None:
         torch.set_num_threads(args.threads)
 
     start = time.perf_counter()
-    camera = synthetic_camera(args.size)
-    config = RenderConfig(image_size=args.size, num_people=tuple(args.people), jpeg_quality=args.jpeg)
+    fields = dict(image_size=args.size, num_people=tuple(args.people))
+    if args.jpeg is not None:
+        fields["jpeg_quality"] = args.jpeg
+    if args.camera == "fisheye":
+        camera = image_circle_camera(((args.size - 1) / 2, (args.size - 1) / 2), args.size / 2 - 1, args.fov, args.lens, args.size, args.height)
+        fields.update(ceiling_fields(args.height, args.fov), person_rho=(0.5, 5.0))
+    else:
+        camera = synthetic_camera(args.size)
+    config = (RenderConfig.randomised if args.randomise else RenderConfig)(**fields)
     renderer = SceneRenderer(camera, config)
     first = renderer.render(args.seed)
     setup = time.perf_counter() - start
@@ -78,6 +94,7 @@ def main(argv: list[str] | None = None) -> None:
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(
+        f"{args.camera}{' randomised' if args.randomise else ''}, "
         f"{args.size}x{args.size}, {torch.get_num_threads()} threads, {args.people[0]}-{args.people[1]} people: "
         f"{args.n / wall:.1f} images/s ({1000 * wall / args.n:.1f} ms wall, {1000 * cpu / args.n:.1f} ms CPU per image; "
         f"setup and first image {setup:.2f} s; load average {load:.2f})"

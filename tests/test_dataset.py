@@ -24,6 +24,8 @@ from omnidrl.data.dataset import (
     write_dataset,
 )
 from omnidrl.geometry import box_mask
+from omnidrl.lenses import image_circle_camera
+from omnidrl.ocam import OCamCamera
 
 SIZE = 128
 
@@ -387,3 +389,85 @@ def test_make_dataset_recipe_smoke(tmp_path):
             recipe.main(["--out", str(out), "--num-images", "3", "--seed", "2", "--image-size", "64", *extra])
         assert message in str(exc.value.code)
     assert len(load_dataset(out)) == 3
+
+
+# ---------------------------------------------------------------------- cameras on the ceiling, randomised built-ins
+def test_published_builtins_keep_their_spec_json():
+    """The JSON stored in the caches of synth-921 and synth-multi: a change would refuse them."""
+    assert ds._spec_json(ds.BUILTIN_DATASETS["synth-921"]) == {
+        "num_images": 921, "image_size": 640, "num_people": [1, 1], "seed": 921, "test_fraction": 0.3, "val_fraction": 0.0}
+    assert ds._spec_json(ds.BUILTIN_DATASETS["synth-multi"]) == {
+        "num_images": 300, "image_size": 640, "num_people": [0, 4], "seed": 4242, "test_fraction": 0.3, "val_fraction": 0.0}
+
+
+def test_randomised_builtins():
+    dr, ceiling = ds.BUILTIN_DATASETS["synth-dr"], ds.BUILTIN_DATASETS["synth-ceiling"]
+    assert dr.randomise and dr.camera == "catadioptric" and dr.num_people == (1, 4) and dr.description
+    assert ds._spec_json(dr)["randomise"] is True and "camera" not in ds._spec_json(dr)
+    camera, overrides, meta = ds._builtin_setup(dr)
+    assert camera is None and overrides == {} and meta == {}
+    assert ceiling.randomise and ceiling.camera == "fisheye" and ceiling.image_size in (512, 640) and ceiling.num_people[1] >= 6
+    camera, overrides, meta = ds._builtin_setup(ceiling)
+    assert isinstance(camera, OCamCamera) and camera.image_size == (ceiling.image_size,) * 2
+    height = meta["camera"]["height"]
+    assert 2.2 <= height <= 3.5 and camera.center[2].item() == pytest.approx(height)
+    assert 180 <= meta["camera"]["fov_deg"] <= 200 and overrides["body_angle_deg"] == 0.0
+    assert overrides["room_height"][0] > height and overrides["sitting_fraction"] > 0
+    render.RenderConfig.randomised(image_size=ceiling.image_size, num_people=ceiling.num_people, **overrides)  # valid
+
+
+def test_fisheye_builtin_is_generated_and_cached(tmp_path, monkeypatch, one_thread):
+    spec = DatasetSpec(num_images=2, image_size=96, num_people=(1, 3), seed=7, test_fraction=0.5, camera="fisheye",
+                       camera_params=(("fov", (185.0, 195.0)), ("height", 2.4)), randomise=True, render=(("sitting_fraction", 0.5),))
+    monkeypatch.setitem(ds.BUILTIN_DATASETS, "tiny-ceiling", spec)
+    data = get_dataset("tiny-ceiling", cache_dir=tmp_path, progress=False)
+    assert (data.root / "calib_results.txt").is_file() and isinstance(data.camera, OCamCamera)
+    assert data.camera.center[2].item() == pytest.approx(2.4) and data.meta["camera"]["height"] == 2.4
+    assert data.meta["builtin"] == ds._spec_json(spec) and data.meta["generator"]["render_config"]["clothing_variety"] is True
+    assert len(data) == 2 and all(t.startswith("pose:") for r in data.records for p in r.people for t in p.tags)
+    assert get_dataset("tiny-ceiling", cache_dir=tmp_path).records == data.records  # reused
+
+
+def test_sample_fisheye_camera_ranges():
+    fixed, drawn = ds.sample_fisheye_camera(128, seed=3, lens="equisolid", fov=190.0, height=2.5, radius=1.0, shift=0.0)
+    reference = image_circle_camera((63.5, 63.5), 64.0, 190.0, "equisolid", 128, 2.5)
+    for name in ("pol", "invpol", "distortion_center", "camera_from_world"):
+        assert torch.equal(getattr(fixed, name), getattr(reference, name)), name
+    assert drawn == {"lens": "equisolid", "fov_deg": 190.0, "radius": 64.0, "center": [63.5, 63.5], "height": 2.5}
+    runs = [ds.sample_fisheye_camera(128, seed=s, lens=("equidistant", "stereographic"))[1] for s in (0, 0, 1, 2, 3)]
+    assert runs[0] == runs[1] and runs[0] != runs[2]
+    for d in runs:
+        assert d["lens"] in ("equidistant", "stereographic") and 180 <= d["fov_deg"] <= 200 and 2.2 <= d["height"] <= 3.5
+        assert 0.95 * 64 <= d["radius"] <= 64 and all(abs(c - 63.5) <= 1.28 for c in d["center"])
+    with pytest.raises(ValueError, match="lens"):
+        ds.sample_fisheye_camera(128, lens="pinhole")
+    with pytest.raises(ValueError, match="fov range"):
+        ds.sample_fisheye_camera(128, fov=(200.0, 180.0))
+
+
+def _recipe():
+    path = Path(__file__).resolve().parents[1] / "recipes" / "make_dataset.py"
+    spec = importlib.util.spec_from_file_location("make_dataset", path)
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    return recipe
+
+
+def test_make_dataset_recipe_fisheye_and_randomised(tmp_path, one_thread):
+    recipe = _recipe()
+    out = tmp_path / "ceiling"
+    recipe.main(["--out", str(out), "--num-images", "3", "--seed", "4", "--people", "2", "4", "--image-size", "128",
+                 "--camera", "fisheye", "--lens", "equidistant", "stereographic", "--fov", "185", "195", "--camera-height", "2.3", "3.1",
+                 "--randomise", "--test-fraction", "0.34"])
+    data = load_dataset(out)
+    assert len(data) == 3 and isinstance(data.camera, OCamCamera) and data.camera.image_size == (128, 128)
+    assert 2.3 <= data.camera.center[2].item() <= 3.1 and data.meta["camera"]["lens"] in ("equidistant", "stereographic")
+    assert all(2 <= len(r.people) <= 4 for r in data.records)
+    assert data.meta["generator"]["render_config"]["body_angle_deg"] == 0.0
+    robot = tmp_path / "robot"
+    recipe.main(["--out", str(robot), "--num-images", "2", "--seed", "4", "--image-size", "128", "--randomise", "--xi", "0.85"])
+    data = load_dataset(robot)
+    assert len(data) == 2 and data.camera.xi.item() == 0.85 and data.meta["generator"]["render_config"]["light_variety"] is True
+    for argv in (["--camera", "fisheye", "--xi", "0.9"], ["--lens", "equisolid"], ["--fov", "190"], ["--fov", "1", "2", "3"]):
+        with pytest.raises(SystemExit):
+            recipe.parse_args(["--out", str(tmp_path / "x"), "--num-images", "1", "--seed", "0", *argv])

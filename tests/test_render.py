@@ -8,7 +8,9 @@ ray marching of implicit surfaces, and from rendering a person alone.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
+import struct
 
 import numpy as np
 import pytest
@@ -155,8 +157,12 @@ def _rot(yaw, x, y):
             Part("cylinder", (-1.4, 0.8, 0.3, 0.1, 0.9), Material((0.5, 0.5, 0.5))),
             lambda p: torch.stack((torch.hypot(p[..., 0] + 1.4, p[..., 1] - 0.8) - 0.3, 0.1 - p[..., 2], p[..., 2] - 0.9)).amax(0),
         ),
+        (
+            Part("tilted_ellipsoid", (1.4, 0.7, 0.9, 0.3, 0.12, 0.45, 0.5, 0.9), Material((0.5, 0.5, 0.5))),
+            lambda p: _tilted_inside(p, (1.4, 0.7, 0.9), (0.3, 0.12, 0.45), 0.5, 0.9),
+        ),
     ],
-    ids=["box", "ellipsoid", "capsule", "cylinder"],
+    ids=["box", "ellipsoid", "capsule", "cylinder", "tilted_ellipsoid"],
 )
 def test_primitive_depth_matches_ray_marching(camera, clean, part, signed):
     out = clean.render_scene(scene_with(clean, parts=[part]), return_ids=True)
@@ -176,6 +182,16 @@ def test_primitive_depth_matches_ray_marching(camera, clean, part, signed):
     assert (hit == rendered).float().mean() > 0.97
     both = hit & rendered
     assert (depth[both] - march[both]).abs().max() < 1e-3
+
+
+def _tilted_inside(p, centre, radii, yaw, pitch):
+    """Implicit function of an ellipsoid turned by yaw about Z, then pitched about its own y axis."""
+    x, y, z = (p[..., i] - centre[i] for i in range(3))
+    x, y = _rot(yaw, x, y)  # into the yawed frame
+    # undo the pitch: the part's z axis points along (sin pitch, 0, cos pitch) of the yawed frame
+    lx = math.cos(pitch) * x - math.sin(pitch) * z
+    lz = math.sin(pitch) * x + math.cos(pitch) * z
+    return sum((a / r) ** 2 for a, r in zip((lx, y, lz), radii)) - 1
 
 
 def _segment_distance(p, a, b):
@@ -351,6 +367,37 @@ def test_render_many_matches_render(renderer):
     many = renderer.render_many([3, 1], progress=False)
     assert [m.seed for m in many] == [3, 1]
     assert torch.equal(many[1].image, renderer.render(1).image)
+
+
+# Computed with the renderer as it was before the variety options existed (the code of the
+# published synth-921 and synth-multi datasets), by the digest below: the default
+# configuration must keep rendering these scenes bit for bit. Keys: image size, people
+# per image, image seed (the first from the built-ins' seed sequences).
+REFERENCE = {
+    (640, (1, 1), 2760644790): ("1dc65285efd542d16904", "28f182fc99619a4dec3e"),  # synth-921 image 0
+    (640, (1, 1), 3096303875): ("1b30acf576a5f77447e8", "e9c9b00ac756221f4e33"),  # synth-921 image 1
+    (640, (0, 4), 2592953886): ("6e12b0d35ec3f5d3b1cc", "e0a87b63ef871e6bf181"),  # synth-multi image 3, 3 people
+    (640, (0, 4), 3671621739): ("ec941b44b4dd500bfc2d", "dfa20be1324abb6c3eb3"),  # synth-multi image 15, 4 people
+    (160, (0, 4), 1): ("13461bc819ab38f9fc74", "09dc51f0b70847fcb5b8"),  # 4 people, office
+    (160, (0, 4), 5): ("63043681a705f06766d5", "793fb94767b3237b98cf"),  # 4 people, corridor
+}
+
+
+def digest(out) -> tuple[str, str]:
+    """sha256 prefixes of the image bytes and of the ground truth (room style, boxes, feet, visibility, poses)."""
+    truth = hashlib.sha256(out.room_style.encode())
+    for p in out.people:
+        truth.update(struct.pack("<12d", *p.box, *p.foot, p.visible, p.height, p.heading, 0.0))
+        truth.update(p.pose.encode())
+    return hashlib.sha256(out.image.cpu().numpy().tobytes()).hexdigest()[:20], truth.hexdigest()[:20]
+
+
+def test_default_config_renders_the_published_scenes_bit_for_bit(one_thread):
+    renderers = {}
+    for (size, people, seed), expected in REFERENCE.items():
+        if (size, people) not in renderers:
+            renderers[size, people] = SceneRenderer(synthetic_camera(size), RenderConfig(image_size=size, num_people=people))
+        assert digest(renderers[size, people].render(seed)) == expected, (size, people, seed)
 
 
 # ---------------------------------------------------------------------------- validation

@@ -1,6 +1,8 @@
 """Data: synthetic omnidirectional scenes, the on-disk dataset format, and unwarping."""
 
 from .render import (
+    ALL_ROOM_STYLES,
+    CARRIED,
     PART_KINDS,
     PATTERNS,
     POSES,
@@ -15,6 +17,7 @@ from .render import (
     Room,
     Scene,
     SceneRenderer,
+    ceiling_fields,
     fov_mask,
     person_box,
     person_parts,
@@ -30,6 +33,7 @@ from .dataset import (
     build_synthetic,
     get_dataset,
     load_dataset,
+    sample_fisheye_camera,
     write_dataset,
 )
 from .unwarp import Unwarper

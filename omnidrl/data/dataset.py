@@ -28,6 +28,25 @@ calibration refers to the sensor's pixels), and held in RGB order.
 :func:`load_dataset` validates everything and raises :class:`DatasetError` naming the file
 and the record. ``annotations.json`` is written last and atomically, so a folder holding
 it is complete.
+
+Built-in datasets
+-----------------
+:data:`BUILTIN_DATASETS` are rendered by :func:`build_synthetic` into the cache on first
+use (:func:`get_dataset`); each :class:`DatasetSpec` says how, and its ``meta["builtin"]``
+JSON must match for a cache to be used:
+
+* ``synth-921``: the paper's setting, 921 images of one pedestrian with the renderer's
+  defaults and its robot camera (catadioptric, ξ 0.9, 1.3 m), 70/30 train/test.
+* ``synth-multi``: 300 images of 0–4 pedestrians, otherwise as ``synth-921``.
+* ``synth-dr``: domain randomisation on the same robot camera,
+  :meth:`RenderConfig.randomised <omnidrl.data.render.RenderConfig.randomised>` with 1–4
+  people (standing, walking, sitting at tables, bending, in groups, carrying things),
+  every room style, repainted surfaces, clutter, distractors, varied lights and sensor;
+  1500 images, 80/20.
+* ``synth-ceiling``: a fisheye on the ceiling looking straight down
+  (:func:`sample_fisheye_camera`: lens law, 180–200° image circle, 2.2–3.5 m, one camera
+  drawn with the seed), randomised scenes with 1–8 people, a third of them seated at
+  tables, mostly meeting rooms and canteens; 1500 images of 512 × 512, 80/20.
 """
 
 from __future__ import annotations
@@ -69,6 +88,7 @@ __all__ = [
     "get_dataset",
     "build_synthetic",
     "sample_camera",
+    "sample_fisheye_camera",
 ]
 
 FORMAT_NAME = "omnidrl-dataset"
@@ -564,7 +584,16 @@ def write_dataset(
 # ---------------------------------------------------------------------- built-in datasets
 @dataclass(frozen=True)
 class DatasetSpec:
-    """How a built-in synthetic dataset is generated (arguments of :func:`build_synthetic`)."""
+    """How a built-in synthetic dataset is generated (arguments of :func:`build_synthetic`).
+
+    ``camera`` is ``"catadioptric"`` (:func:`sample_camera`; with no ``camera_params``
+    the renderer's default robot camera) or ``"fisheye"`` (:func:`sample_fisheye_camera`
+    on the ceiling, with :func:`omnidrl.data.render.ceiling_fields`); ``camera_params``
+    are that function's keyword arguments as ``(name, value)`` pairs, drawn with the
+    dataset's seed. ``randomise`` starts from :meth:`RenderConfig.randomised
+    <omnidrl.data.render.RenderConfig.randomised>`, ``render`` overrides
+    :class:`~omnidrl.data.render.RenderConfig` fields (``(name, value)`` pairs).
+    """
 
     num_images: int
     image_size: int
@@ -573,6 +602,10 @@ class DatasetSpec:
     test_fraction: float = 0.3
     val_fraction: float = 0.0
     description: str = ""
+    camera: str = "catadioptric"
+    camera_params: tuple[tuple[str, object], ...] = ()
+    randomise: bool = False
+    render: tuple[tuple[str, object], ...] = ()
 
 
 BUILTIN_DATASETS: dict[str, DatasetSpec] = {
@@ -592,6 +625,39 @@ BUILTIN_DATASETS: dict[str, DatasetSpec] = {
         test_fraction=0.3,
         description="0 to 4 pedestrians per image, 70/30 train/test split.",
     ),
+    "synth-dr": DatasetSpec(
+        num_images=1500,
+        image_size=640,
+        num_people=(1, 4),
+        seed=2017,
+        test_fraction=0.2,
+        randomise=True,
+        description=(
+            "Domain randomisation on the robot's catadioptric camera (xi 0.9, 1.3 m, as synth-921): "
+            "RenderConfig.randomised() with 1 to 4 people who stand, walk, sit at tables, bend, gesture and carry "
+            "things, in every room style with repainted surfaces, clutter, distractors, varied lights and sensor; "
+            "1500 images, 80/20 train/test split."
+        ),
+    ),
+    "synth-ceiling": DatasetSpec(
+        num_images=1500,
+        image_size=512,
+        num_people=(1, 8),
+        seed=2021,
+        test_fraction=0.2,
+        camera="fisheye",
+        camera_params=(("lens", ("equidistant", "equisolid", "stereographic")), ("fov", (180.0, 200.0)), ("height", (2.2, 3.5))),
+        randomise=True,
+        render=(("person_rho", (0.5, 5.0)), ("sitting_fraction", 0.35), ("bending_fraction", 0.1),
+                ("room_styles", ("meeting", "meeting", "canteen", "office", "lab"))),
+        description=(
+            "A fisheye on the ceiling looking straight down, one camera drawn with the seed from lens laws, fields "
+            "of view 180-200 degrees, circle radius and centre, heights 2.2-3.5 m (seed 2021: equidistant, 186 "
+            "degrees, 2.93 m); 512x512 images of randomised scenes with 1 to 8 people standing, walking, sitting on "
+            "chairs at tables (35 %) and bending (10 %), mostly in meeting rooms and canteens; 1500 images, 80/20 "
+            "train/test split."
+        ),
+    ),
 }
 
 
@@ -602,10 +668,34 @@ def default_cache_dir() -> Path:
 
 
 def _spec_json(spec: DatasetSpec) -> dict:
-    """The settings that determine a built-in's content, as stored in its ``meta["builtin"]``."""
+    """The settings that determine a built-in's content, as stored in its ``meta["builtin"]``.
+
+    Fields added after the first built-ins are left out at their default values, so
+    that the JSON of those built-ins, and the caches holding it, stay valid.
+    """
     settings = dataclasses.asdict(spec)
     del settings["description"]
+    for field in ("camera", "camera_params", "randomise", "render"):
+        if settings[field] == _SPEC_DEFAULTS[field]:
+            del settings[field]
     return json.loads(json.dumps(settings))
+
+
+_SPEC_DEFAULTS = {f.name: f.default for f in dataclasses.fields(DatasetSpec)}
+
+
+def _builtin_setup(spec: DatasetSpec) -> tuple[UnifiedCamera | OCamCamera | None, dict, dict]:
+    """A built-in's camera (None: the renderer's default), RenderConfig overrides and camera meta."""
+    params = dict(spec.camera_params)
+    render = dict(spec.render)
+    if spec.camera == "fisheye":
+        from .render import ceiling_fields
+
+        camera, drawn = sample_fisheye_camera(spec.image_size, spec.seed, **params)
+        return camera, {**ceiling_fields(drawn["height"], drawn["fov_deg"]), **render}, {"camera": drawn}
+    if spec.camera != "catadioptric":
+        raise ValueError(f"DatasetSpec.camera must be 'catadioptric' or 'fisheye', got {spec.camera!r}")
+    return (sample_camera(spec.image_size, spec.seed, **params) if params else None), render, {}
 
 
 def get_dataset(name_or_path: str | os.PathLike, cache_dir: str | os.PathLike | None = None, progress: bool = True) -> OmniDataset:
@@ -628,10 +718,11 @@ def get_dataset(name_or_path: str | os.PathLike, cache_dir: str | os.PathLike | 
             base.mkdir(parents=True, exist_ok=True)
             tmp = Path(tempfile.mkdtemp(prefix=f".{key}.partial-", dir=base))
             try:
+                camera, overrides, camera_meta = _builtin_setup(spec)
                 build_synthetic(
-                    tmp, spec.num_images, spec.seed, image_size=spec.image_size, num_people=spec.num_people,
+                    tmp, spec.num_images, spec.seed, image_size=spec.image_size, num_people=spec.num_people, camera=camera,
                     test_fraction=spec.test_fraction, val_fraction=spec.val_fraction, name=key,
-                    meta={"builtin": _spec_json(spec)}, progress=progress,
+                    meta={"builtin": _spec_json(spec), **camera_meta}, progress=progress, randomise=spec.randomise, **overrides,
                 )
                 os.rename(tmp, target)
             except OSError:
@@ -690,6 +781,45 @@ def sample_camera(
     )
 
 
+def sample_fisheye_camera(
+    image_size: int = 640,
+    seed: int = 0,
+    *,
+    lens="equidistant",
+    fov=(180.0, 200.0),
+    height=(2.2, 3.5),
+    radius=(0.95, 1.0),
+    shift=(-0.01, 0.01),
+) -> tuple[OCamCamera, dict]:
+    """A fisheye on the ceiling looking straight down (:func:`omnidrl.lenses.image_circle_camera`), drawn from ranges.
+
+    ``lens`` is a lens law of :data:`omnidrl.lenses.LENS_LAWS` or a sequence of them (one
+    is drawn); ``fov`` the full angle of the image circle in degrees, ``height`` the
+    viewpoint's height in metres, ``radius`` the circle's radius as a fraction of half the
+    image side, ``shift`` the offsets of its centre from the image centre as fractions of
+    the image side (drawn for u and v). Numbers are used as they are, ``(low, high)``
+    ranges are drawn uniformly with ``numpy.random.default_rng([seed, 1])``.
+
+    Returns the camera and the drawn parameters (``lens``, ``fov_deg``, ``radius``,
+    ``center``, ``height``): :func:`omnidrl.data.render.ceiling_fields` takes the height
+    and field of view.
+    """
+    from ..lenses import LENS_LAWS, image_circle_camera
+
+    rng = np.random.default_rng([seed, 1])
+    lenses = (lens,) if isinstance(lens, str) else tuple(lens)
+    if not lenses or any(x not in LENS_LAWS for x in lenses):
+        raise ValueError(f"lens must be one of {LENS_LAWS} or a sequence of them, got {lens!r}")
+    law = lenses[int(rng.integers(len(lenses)))]
+    fov_deg = _value_or_range(fov, rng, "fov")
+    h = _value_or_range(height, rng, "height")
+    r = _value_or_range(radius, rng, "radius") * image_size / 2
+    du, dv = _value_or_range(shift, rng, "shift") * image_size, _value_or_range(shift, rng, "shift") * image_size
+    centre = ((image_size - 1) / 2 + du, (image_size - 1) / 2 + dv)
+    camera = image_circle_camera(centre, r, fov_deg, law, image_size, h)
+    return camera, {"lens": law, "fov_deg": fov_deg, "radius": r, "center": list(centre), "height": h}
+
+
 def _split_assignment(num_images: int, seed: int, test_fraction: float, val_fraction: float) -> list[str]:
     """Shuffle indices with ``default_rng(seed)``: the first ``round(test·N)`` are test, then val, the rest train."""
     order = np.random.default_rng(seed).permutation(num_images)
@@ -707,7 +837,7 @@ def build_synthetic(
     seed: int,
     image_size: int = 640,
     num_people: tuple[int, int] = (1, 1),
-    camera: UnifiedCamera | None = None,
+    camera: UnifiedCamera | OCamCamera | None = None,
     test_fraction: float = 0.3,
     val_fraction: float = 0.0,
     *,
@@ -716,6 +846,7 @@ def build_synthetic(
     meta: dict | None = None,
     overwrite: bool = False,
     progress: bool = True,
+    randomise: bool = False,
     **render_config_overrides,
 ) -> OmniDataset:
     """Render a synthetic dataset with :class:`omnidrl.data.render.SceneRenderer` and write it.
@@ -724,8 +855,12 @@ def build_synthetic(
     (so a smaller dataset with the same seed holds the first images of a larger one);
     splits are drawn as in :func:`_split_assignment` (default 70/30 train/test). People
     carry the tag ``"pose:<pose>"`` and images ``"room:<style>"``. ``camera`` defaults to
-    ``synthetic_camera(image_size)`` and must be ``image_size`` square; further keyword
-    arguments override :class:`~omnidrl.data.render.RenderConfig` fields.
+    ``synthetic_camera(image_size)`` and must be ``image_size`` square (an
+    :class:`~omnidrl.ocam.OCamCamera` too, e.g. from :func:`sample_fisheye_camera`, whose
+    renderer settings :func:`omnidrl.data.render.ceiling_fields` gives). ``randomise``
+    starts from :meth:`RenderConfig.randomised <omnidrl.data.render.RenderConfig.randomised>`
+    instead of the defaults; further keyword arguments override
+    :class:`~omnidrl.data.render.RenderConfig` fields.
     """
     from .render import RenderConfig, SceneRenderer, synthetic_camera
 
@@ -744,7 +879,8 @@ def build_synthetic(
     camera = synthetic_camera(image_size=image_size) if camera is None else camera
     if camera.image_size != (image_size, image_size):
         raise ValueError(f"camera.image_size {camera.image_size} does not match image_size {image_size}")
-    config = RenderConfig(image_size=image_size, num_people=tuple(num_people), **render_config_overrides)
+    make_config = RenderConfig.randomised if randomise else RenderConfig
+    config = make_config(image_size=image_size, num_people=tuple(num_people), **render_config_overrides)
     renderer = SceneRenderer(camera, config)
     seeds = [int(s) for s in np.random.SeedSequence(int(seed)).generate_state(int(num_images))]
     splits = _split_assignment(int(num_images), int(seed), test_fraction, val_fraction)
