@@ -1,0 +1,96 @@
+"""An agent on real overhead-fisheye frames annotated with rotated boxes (CEPDOF-style), scored with AP50.
+
+    python bench/real_dev.py --checkpoint logs/multitask_ddqn-ceiling-s0/checkpoint.pt \\
+        --frames ../shared/real-dev/cepdof-lunch3
+
+The folder holds ``images/``, ``annotations.json`` (rotated boxes ``[cx, cy, w, h, angle]``,
+see :mod:`omnidrl.rbox`) and, as no calibration ships with such data, ``calibration_estimate.json``
+with the image circle (``default``: ``cx``, ``cy``, ``r``). The camera is modelled from that circle
+(:func:`omnidrl.lenses.image_circle_camera`: ``--lens`` law, ``--fov`` across the circle) at
+``--height`` metres, and ``recipes/detect.py`` runs on the frames resized to ``--size`` pixels
+with ``--rbox-annotations``. Prints precision, recall, AP50 and the matched rotated-box IoU, and
+with ``--draw N`` writes N frames with the detections (red) and the annotations (green) to the
+output folder. Everything it writes goes to ``--out`` (default ``logs/real-dev/<name>``): the frames'
+licence may not allow copying them, so nothing here is meant to be committed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--frames", required=True, help="folder with images/, annotations.json, calibration_estimate.json")
+    p.add_argument("--lens", default="equidistant", choices=("equidistant", "equisolid", "stereographic"))
+    p.add_argument("--fov", type=float, default=180.0, help="degrees spanned by the image circle")
+    p.add_argument("--height", type=float, default=2.6, help="camera height above the floor, metres")
+    p.add_argument("--size", type=int, default=640, help="search frames resized to this width")
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--select-threshold", type=float, default=0.5)
+    p.add_argument("--draw", type=int, default=3, help="frames to draw with detections and annotations")
+    p.add_argument("--out", default=None)
+    p.add_argument("--threads", type=int, default=1)
+    args = p.parse_args(argv)
+
+    import cv2
+
+    from omnidrl.io import decode_image
+    from omnidrl.lenses import image_circle_camera
+    from omnidrl.ocam import save_ocam_calibration
+    from omnidrl.rbox import load_rbox_annotations, rbox_corners
+
+    root = Path(args.frames)
+    try:
+        circle = json.loads((root / "calibration_estimate.json").read_text())["default"]
+        images = load_rbox_annotations(root / "annotations.json")
+    except (OSError, KeyError, ValueError) as exc:
+        sys.exit(f"error: {root}: {exc}")
+    width, height = images[0].width, images[0].height
+    camera = image_circle_camera((circle["cx"], circle["cy"]), circle["r"], args.fov, args.lens, (width, height), args.height)
+    out = Path(args.out or REPO / "logs" / "real-dev" / root.name)
+    out.mkdir(parents=True, exist_ok=True)
+    calibration = out / "calib_results.txt"
+    save_ocam_calibration(calibration, camera)
+
+    sys.path.insert(0, str(REPO / "recipes"))
+    import detect
+
+    metrics = detect.main(["--checkpoint", args.checkpoint, "--input", str(root / "images"), "--calibration", str(calibration),
+                           "--scale", str(args.size / width), "--rbox-annotations", str(root / "annotations.json"),
+                           "--out", str(out / "detect"), "--overwrite", "--rounds", str(args.rounds),
+                           "--select-threshold", str(args.select_threshold), "--no-record", "--no-progress",
+                           "--threads", str(args.threads)])
+    r = metrics["rbox"]
+    print(f"{root.name}: {int(r['images'])} frames, {int(r['people'])} people: precision {r['precision']:.3f}, recall "
+          f"{r['recall']:.3f}, AP50 {r['ap50']:.3f}, matched rotated-box IoU {r['matched_iou']:.3f} "
+          f"({int(r['detections'])} detections; camera {args.lens} {args.fov:.0f} deg at {args.height} m)")
+    lines = [json.loads(x) for x in (out / "detect" / "detections.jsonl").read_text().splitlines()]
+    by_name = {a.file_name: a for a in images}
+    for line in lines[: args.draw]:
+        name = Path(line["source"]).name
+        frame = decode_image(Path(line["source"]).read_bytes(), line["source"]).permute(1, 2, 0).numpy()[..., ::-1].copy()
+        for rb in by_name[name].rboxes if name in by_name else []:
+            cv2.polylines(frame, [np.round(rbox_corners(rb)).astype(np.int32)], True, (40, 200, 40), 5, cv2.LINE_AA)
+        for d in line["detections"]:
+            cv2.polylines(frame, [np.round(np.asarray(d["outline"])).astype(np.int32)], True, (40, 40, 230), 5, cv2.LINE_AA)
+            x, y = np.asarray(d["outline"]).mean(0)
+            cv2.putText(frame, f"{d['score']:.2f}", (int(x), int(y)), cv2.FONT_HERSHEY_SIMPLEX, 1.5, (40, 40, 230), 3)
+        small = cv2.resize(frame, (1024, int(1024 * frame.shape[0] / frame.shape[1])), interpolation=cv2.INTER_AREA)
+        cv2.imwrite(str(out / f"{Path(name).stem}-detections.png"), small)
+    summary = {**r, "lens": args.lens, "fov": args.fov, "height": args.height, "size": args.size, "rounds": args.rounds,
+               "checkpoint": args.checkpoint}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+if __name__ == "__main__":
+    main()
