@@ -7,15 +7,20 @@ called on a sampled batch before the update (:class:`omnidrl.trainer.Learner`'s
 ``person_coverage`` and its transition's reward are those of the original.
 
 - :class:`FlipHalf` mirrors a random half of a batch left to right.
-- :class:`PhotometricAugment` is kornia's colour jitter, greyscale, Gaussian blur,
-  Gaussian noise and random erasing (cutout): the variation of real sensors and scenes
-  that a rendered training set lacks.
+- :class:`PhotometricAugment` is colour jitter (:class:`ColourJitter`), greyscale and
+  kornia's Gaussian blur, Gaussian noise and random erasing (cutout): the variation of
+  real sensors and scenes that a rendered training set lacks.
+- :class:`ColourJitter` draws brightness, contrast, saturation and hue changes as one
+  affine colour transform per crop (hue a rotation about the grey axis in YIQ space), so
+  a batch costs one small matrix product: kornia's ``ColorJitter`` goes through HSV and
+  takes about 30 times longer on a CPU, more than the update it would serve.
 
 :func:`make_augmentation` builds the one ``config.augment`` names.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Callable, Sequence
 
 import torch
@@ -23,7 +28,10 @@ from tensordict import TensorDictBase
 
 from .config import AugmentConfig
 
-__all__ = ["FlipHalf", "PhotometricAugment", "Compose", "make_augmentation", "AUGMENTATIONS"]
+__all__ = ["FlipHalf", "colour_transform", "ColourJitter", "PhotometricAugment", "Compose", "make_augmentation", "AUGMENTATIONS"]
+
+# RGB -> YIQ (NTSC): Y is the luminance; a hue change turns the chroma plane (I, Q) about the Y axis
+_YIQ = torch.tensor([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]], dtype=torch.float64)
 
 AUGMENTATIONS = ("none", "photometric")
 
@@ -48,6 +56,57 @@ class FlipHalf:
         return td
 
 
+def colour_transform(x: torch.Tensor, hue: torch.Tensor, saturation: torch.Tensor, brightness: torch.Tensor,
+                     contrast: torch.Tensor) -> torch.Tensor:
+    """Images (n, 3, H, W) in [0, 1] with per-image colour changes (n,) each, clipped to [0, 1].
+
+    ``hue`` turns (1: a full turn) of the chroma about the grey axis in YIQ space (the
+    luminance stays); ``saturation`` blends with the luminance (0: grey, 1: unchanged);
+    ``brightness`` scales; ``contrast`` blends with the image's mean luminance (1: unchanged).
+    Applied in that order; the first three make one 3×3 matrix per image.
+    """
+    n = x.shape[0]
+    yiq = _YIQ.to(x)
+    theta = 2 * math.pi * hue.to(x)
+    rot = torch.zeros(n, 3, 3, dtype=x.dtype, device=x.device)
+    rot[:, 0, 0] = 1
+    rot[:, 1, 1], rot[:, 1, 2] = torch.cos(theta), -torch.sin(theta)
+    rot[:, 2, 1], rot[:, 2, 2] = torch.sin(theta), torch.cos(theta)
+    grey = torch.ones(3, 1, dtype=x.dtype, device=x.device) @ yiq[:1]  # every channel takes the luminance
+    sat = saturation.to(x)[:, None, None]
+    m = brightness.to(x)[:, None, None] * (sat * torch.eye(3, dtype=x.dtype, device=x.device) + (1 - sat) * grey)
+    m = m @ torch.linalg.inv(yiq) @ rot @ yiq
+    y = torch.einsum("nij,njhw->nihw", m, x)
+    luma = torch.einsum("j,njhw->nhw", yiq[0], y).mean((-1, -2))
+    c = contrast.to(x)[:, None, None, None]
+    return (c * y + (1 - c) * luma[:, None, None, None]).clamp_(0, 1)
+
+
+class ColourJitter(torch.nn.Module):
+    """Random brightness, contrast, saturation and hue (:func:`colour_transform`) of images in [0, 1].
+
+    Per image, with probability ``p``: hue ``U(-hue, hue)`` turns, saturation, brightness and
+    contrast factors ``U(1 - v, 1 + v)`` for their ``v``. Draws from torch's global generator.
+    """
+
+    def __init__(self, brightness: float = 0.4, contrast: float = 0.4, saturation: float = 0.4, hue: float = 0.08,
+                 p: float = 0.8) -> None:
+        super().__init__()
+        for name, v in (("brightness", brightness), ("contrast", contrast), ("saturation", saturation)):
+            if not 0 <= v <= 1:
+                raise ValueError(f"{name} must be in [0, 1], got {v}")
+        if not 0 <= hue <= 0.5 or not 0 <= p <= 1:
+            raise ValueError(f"hue must be in [0, 0.5] and p in [0, 1], got {hue}, {p}")
+        self.brightness, self.contrast, self.saturation, self.hue, self.p = brightness, contrast, saturation, hue, p
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        u = torch.rand(x.shape[0], 5)
+        on = u[:, 4] < self.p
+        draw = lambda k, v: torch.where(on, 1 + (2 * u[:, k] - 1) * v, 1.0)  # noqa: E731
+        hue = torch.where(on, (2 * u[:, 0] - 1) * self.hue, 0.0)
+        return colour_transform(x, hue, draw(1, self.saturation), draw(2, self.brightness), draw(3, self.contrast))
+
+
 class PhotometricAugment:
     """kornia's photometric augmentations of uint8 crops (see the module docstring).
 
@@ -56,10 +115,10 @@ class PhotometricAugment:
         keys: the crop entries to augment, each with its own random draw (the current and
             the next observation of a transition, as DrQ augments both).
 
-    At ``strength=1``: colour jitter (brightness, contrast, saturation ±0.4, hue ±0.08) with
-    p = 0.8, greyscale with p = 0.1, Gaussian blur (σ 0.1–1.6 px) with p = 0.3, Gaussian
-    noise (σ 0.04) with p = 0.3, random erasing of 2–15 % of the crop with p = 0.3. Draws
-    from torch's global generator.
+    At ``strength=1``: colour jitter (:class:`ColourJitter`: brightness, contrast, saturation
+    ±0.4, hue ±0.08 turns) with p = 0.8, greyscale with p = 0.1 (kornia), Gaussian blur
+    (σ 0.1–1.6 px) with p = 0.3, Gaussian noise (σ 0.04) with p = 0.3 and random erasing of
+    2–15 % of the crop with p = 0.3 (kornia's). Draws from torch's global generator.
     """
 
     def __init__(self, strength: float = 1.0, keys: Sequence = ("pixels", ("next", "pixels"))) -> None:
@@ -70,7 +129,7 @@ class PhotometricAugment:
         s = float(strength)
         self.strength, self.keys = s, tuple(keys)
         self.pipeline = torch.nn.Sequential(
-            K.ColorJitter(brightness=0.4 * s, contrast=0.4 * s, saturation=0.4 * s, hue=0.08 * s, p=0.8),
+            ColourJitter(brightness=0.4 * s, contrast=0.4 * s, saturation=0.4 * s, hue=0.08 * s, p=0.8),
             K.RandomGrayscale(p=0.1 * s),
             K.RandomGaussianBlur((5, 5), (0.1, 0.1 + 1.5 * s), p=0.3),
             K.RandomGaussianNoise(mean=0.0, std=0.04 * s, p=0.3),

@@ -83,3 +83,46 @@ def test_egreedy_with_the_action_mask_never_takes_a_forbidden_action():
     assert not (taken & ~mask).any()
     taken = without(td.clone())["action"].bool()
     assert (taken & ~mask).any(-1).float().mean() > 0.05  # about 1 in 9 draws is the forbidden move
+
+
+# ---------------------------------------------------------------------- augmentation
+def test_colour_transform_identities():
+    """Against colour science identities: a hue turn keeps the luminance (Y of YIQ) and a full
+    turn is the identity; saturation 0 leaves the luminance in every channel; brightness scales;
+    contrast 0 leaves the mean luminance everywhere."""
+    from omnidrl.augment import colour_transform
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(4, 3, 6, 5, generator=g, dtype=torch.float64) * 0.5 + 0.25  # no clipping in play
+    one, zero = torch.ones(4, dtype=torch.float64), torch.zeros(4, dtype=torch.float64)
+    w = torch.tensor([0.299, 0.587, 0.114], dtype=torch.float64)
+    luma = lambda t: torch.einsum("j,njhw->nhw", w, t)  # noqa: E731
+    torch.testing.assert_close(colour_transform(x, zero, one, one, one), x)
+    torch.testing.assert_close(colour_transform(x, one, one, one, one), x)  # a full turn
+    turned = colour_transform(x, torch.full((4,), 0.1, dtype=torch.float64), one, one, one)
+    torch.testing.assert_close(luma(turned), luma(x))
+    assert (turned - x).abs().max() > 0.01
+    grey = colour_transform(x, zero, zero, one, one)
+    for c in range(3):
+        torch.testing.assert_close(grey[:, c], luma(x))
+    torch.testing.assert_close(colour_transform(x, zero, one, 1.2 * one, one), 1.2 * x)
+    flat = colour_transform(x, zero, one, one, zero)
+    torch.testing.assert_close(flat, luma(x).mean((-1, -2))[:, None, None, None].expand_as(x))
+
+
+def test_photometric_augment_keeps_shapes_and_changes_crops():
+    from omnidrl.augment import PhotometricAugment
+
+    torch.manual_seed(0)
+    td = TensorDict({"pixels": torch.randint(0, 256, (64, 3, 20, 20), dtype=torch.uint8),
+                     "next": {"pixels": torch.randint(0, 256, (64, 3, 20, 20), dtype=torch.uint8)},
+                     "person_coverage": torch.rand(64, 1)}, [64])
+    before = td.clone()
+    out = PhotometricAugment(1.0)(td)
+    assert out["pixels"].dtype == torch.uint8 and out["pixels"].shape == before["pixels"].shape
+    changed = (out["pixels"] != before["pixels"]).flatten(1).any(1).float().mean()
+    assert changed > 0.7  # colour jitter alone touches 80 % of the crops
+    assert torch.equal(out["person_coverage"], before["person_coverage"])  # labels stand
+    assert torch.equal(PhotometricAugment(0.0)(before.clone())["pixels"], before["pixels"])
+    with pytest.raises(ValueError, match="strength"):
+        PhotometricAugment(1.5)
