@@ -274,6 +274,20 @@ PRESETS: dict[str, Config] = {
         expert=ExpertConfig(demo_frames=5_000, guided=(0.5, 0.05), expert_trigger_iou=0.8),
         classifier=ClassifierConfig(cls_start_crops=20_000, cls_flip=True),
     ),
+    # the main job: quick's training on domain-randomised scenes (synth-dr), so that the agent meets images unlike
+    # its renderer's defaults; the paper's tables use quick on synth-921
+    "general": Config(
+        "general",
+        data=DataConfig("synth-dr"),
+        env=EnvConfig(no_undo=True, crop_mode="rectified"),
+        exploration=ExplorationConfig(anneal_frames=50_000),
+        buffer=BufferConfig(buffer_size=40_000),
+        loss=LossConfig(expert_margin=2.0),
+        optim=OptimConfig(lr=2.5e-4),
+        train=TrainConfig(total_frames=88_000, updates_per_batch=15, eval_every=16_000, eval_images=46),
+        expert=ExpertConfig(demo_frames=5_000, guided=(0.5, 0.05), expert_trigger_iou=0.8),
+        classifier=ClassifierConfig(cls_start_crops=20_000, cls_flip=True),
+    ),
     # a ceiling fisheye looking down at seated and standing people: two rings of eight start boxes (people sit all
     # over the room, far from the axis too), quick's training otherwise
     "ceiling": Config(
