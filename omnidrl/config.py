@@ -248,6 +248,18 @@ class Config:
         return fresh
 
 
+_QUICK = Config(
+    "quick",
+    env=EnvConfig(no_undo=True, crop_mode="rectified"),
+    exploration=ExplorationConfig(anneal_frames=50_000),
+    buffer=BufferConfig(buffer_size=40_000),
+    loss=LossConfig(expert_margin=2.0),
+    optim=OptimConfig(lr=2.5e-4),
+    train=TrainConfig(total_frames=88_000, updates_per_batch=15, eval_every=16_000, eval_images=46),
+    expert=ExpertConfig(demo_frames=5_000, guided=(0.5, 0.05), expert_trigger_iou=0.8),
+    classifier=ClassifierConfig(cls_start_crops=20_000, cls_flip=True),
+)
+
 PRESETS: dict[str, Config] = {
     # seconds: used by the tests
     "smoke": Config(
@@ -260,48 +272,17 @@ PRESETS: dict[str, Config] = {
                           eval_images=2, checkpoint_every=48),
         expert=ExpertConfig(demo_frames=16),
     ),
-    # the CPU default: at most 30 minutes on one core of a 2-core machine
+    # the paper's setting on a CPU (synth-921; the paper's tables): at most 30 minutes on one core of a 2-core machine
     # (rectified crops: a person looks the same, upright, at every azimuth, which the CNN learns far sooner than the
     # rotated person of the paper's enclosing crop; see docs/results.md)
-    "quick": Config(
-        "quick",
-        env=EnvConfig(no_undo=True, crop_mode="rectified"),
-        exploration=ExplorationConfig(anneal_frames=50_000),
-        buffer=BufferConfig(buffer_size=40_000),
-        loss=LossConfig(expert_margin=2.0),
-        optim=OptimConfig(lr=2.5e-4),
-        train=TrainConfig(total_frames=88_000, updates_per_batch=15, eval_every=16_000, eval_images=46),
-        expert=ExpertConfig(demo_frames=5_000, guided=(0.5, 0.05), expert_trigger_iou=0.8),
-        classifier=ClassifierConfig(cls_start_crops=20_000, cls_flip=True),
-    ),
+    "quick": _QUICK,
     # the main job: quick's training on domain-randomised scenes (synth-dr), so that the agent meets images unlike
-    # its renderer's defaults; the paper's tables use quick on synth-921
-    "general": Config(
-        "general",
-        data=DataConfig("synth-dr"),
-        env=EnvConfig(no_undo=True, crop_mode="rectified"),
-        exploration=ExplorationConfig(anneal_frames=50_000),
-        buffer=BufferConfig(buffer_size=40_000),
-        loss=LossConfig(expert_margin=2.0),
-        optim=OptimConfig(lr=2.5e-4),
-        train=TrainConfig(total_frames=88_000, updates_per_batch=15, eval_every=16_000, eval_images=46),
-        expert=ExpertConfig(demo_frames=5_000, guided=(0.5, 0.05), expert_trigger_iou=0.8),
-        classifier=ClassifierConfig(cls_start_crops=20_000, cls_flip=True),
-    ),
+    # its renderer's defaults
+    "general": dataclasses.replace(_QUICK, name="general").replace(dataset="synth-dr"),
     # a ceiling fisheye looking down at seated and standing people: two rings of eight start boxes (people sit all
     # over the room, far from the axis too), quick's training otherwise
-    "ceiling": Config(
-        "ceiling",
-        data=DataConfig("synth-ceiling"),
-        env=EnvConfig(no_undo=True, crop_mode="rectified", start_rho=(1.0, 2.2), start_size=(1.2, 1.8), num_starts=8),
-        exploration=ExplorationConfig(anneal_frames=50_000),
-        buffer=BufferConfig(buffer_size=40_000),
-        loss=LossConfig(expert_margin=2.0),
-        optim=OptimConfig(lr=2.5e-4),
-        train=TrainConfig(total_frames=88_000, updates_per_batch=15, eval_every=16_000, eval_images=46),
-        expert=ExpertConfig(demo_frames=5_000, guided=(0.5, 0.05), expert_trigger_iou=0.8),
-        classifier=ClassifierConfig(cls_start_crops=20_000, cls_flip=True),
-    ),
+    "ceiling": dataclasses.replace(_QUICK, name="ceiling").replace(dataset="synth-ceiling", start_rho=(1.0, 2.2),
+                                                                    start_size=(1.2, 1.8), num_starts=8),
     # the paper's scale, for a GPU: 224x224 crops, about 1e6 steps, C = 15000, lr 1e-4
     "paper": Config(
         "paper",
