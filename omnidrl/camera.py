@@ -132,6 +132,26 @@ def look_down_pose(height: float, dtype: torch.dtype = torch.float64) -> Tensor:
     return pose
 
 
+_MIN_FOCAL, _MAX_FOCAL = 0.01, 100.0  # focal lengths, in units of the larger image side
+_MAX_SKEW = 10.0  # |skew| in units of fx
+_MAX_XI = 100.0
+_MAX_DISTORTION = 100.0  # |k1|, |k2|, |p1|, |p2|
+_MAX_TRANSLATION = 1000.0  # metres: the longest pose translation a calibration may hold
+
+
+def _check_pose(pose: Tensor) -> None:
+    """Raise :class:`CalibrationError` unless ``pose`` (4, 4) is a rigid transform ``[[R, t], [0, 0, 0, 1]]``
+    with ``R`` a rotation and ``|t|`` at most ``_MAX_TRANSLATION`` metres."""
+    R = pose[:3, :3]
+    eye = torch.eye(3, dtype=pose.dtype, device=pose.device)
+    bottom = torch.tensor([0, 0, 0, 1], dtype=pose.dtype, device=pose.device)
+    if not torch.allclose(R @ R.T, eye, atol=1e-5) or torch.linalg.det(R) < 0 or not torch.allclose(pose[3], bottom):
+        raise CalibrationError("camera_from_world must be a rigid transform [[R, t], [0, 0, 0, 1]] with R a rotation")
+    length = torch.linalg.vector_norm(pose[:3, 3]).item()
+    if length > _MAX_TRANSLATION:
+        raise CalibrationError(f"camera_from_world's translation t must be at most {_MAX_TRANSLATION:g} m long, got |t| = {length:g} m")
+
+
 def _as_param(value, name: str, dtype, device, shape=()) -> Tensor:
     t = torch.as_tensor(np.asarray(value) if not isinstance(value, Tensor) else value, dtype=dtype, device=device)
     if t.numel() != math.prod(shape):
@@ -251,28 +271,51 @@ class UnifiedCamera(PosedCamera):
         dtype: torch.dtype = torch.float64,
         device: torch.device | str | None = None,
     ) -> "UnifiedCamera":
-        """Build a camera from OpenCV omnidir parameters (as ``cv::omnidir::calibrate`` gives)."""
+        """Build a camera from OpenCV omnidir parameters (as ``cv::omnidir::calibrate`` gives).
+
+        Besides shapes and finiteness, the parameters must lie within sanity bounds that
+        every real calibration meets (:class:`CalibrationError` naming the field otherwise):
+        focal lengths ``fx``, ``fy`` from 0.01 (or 1 pixel, when that is less: the identity
+        K of the normalised plane) to 100 times the larger image side; ``|skew| <= 10 fx``;
+        the principal point within ``[-width, 2 width] x [-height, 2 height]``;
+        ``0 <= xi <= 100``; ``|k1|, |k2|, |p1|, |p2| <= 100``; the pose's translation at most
+        1000 m long.
+        """
+        if len(image_size) != 2 or any(int(s) <= 0 or int(s) != s for s in image_size):
+            raise CalibrationError(f"image_size must be (width, height) positive integers, got {image_size}")
+        width, height = int(image_size[0]), int(image_size[1])
         K = _as_param(K, "K", dtype, device, (3, 3))
         if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
             raise CalibrationError(f"K must be upper triangular with K[2,2] = 1, got {K.tolist()}")
         if K[0, 0] <= 0 or K[1, 1] <= 0:
             raise CalibrationError(f"K's focal lengths must be positive, got fx={K[0,0].item()}, fy={K[1,1].item()}")
+        side = max(width, height)
+        low, high = min(_MIN_FOCAL * side, 1.0), _MAX_FOCAL * side
+        for field, value in (("fx (K[0,0])", K[0, 0].item()), ("fy (K[1,1])", K[1, 1].item())):
+            if not low <= value <= high:
+                raise CalibrationError(
+                    f"K's focal length {field} must lie in [{low:g}, {high:g}] pixels ({_MIN_FOCAL:g} to {_MAX_FOCAL:g} "
+                    f"times the larger image side {side}), got {value:g}"
+                )
+        if abs(K[0, 1].item()) > _MAX_SKEW * K[0, 0].item():
+            raise CalibrationError(f"K's skew s (K[0,1]) must satisfy |s| <= {_MAX_SKEW:g} fx = {_MAX_SKEW * K[0, 0].item():g}, got {K[0, 1].item():g}")
+        for field, value, size in (("cx (K[0,2])", K[0, 2].item(), width), ("cy (K[1,2])", K[1, 2].item(), height)):
+            if not -size <= value <= 2 * size:
+                raise CalibrationError(f"K's principal point {field} must lie in [{-size}, {2 * size}] (-1 to 2 image sides), got {value:g}")
         D = _as_param(D, "D", dtype, device, (4,))
+        for field, value in zip(("k1", "k2", "p1", "p2"), D.tolist()):
+            if abs(value) > _MAX_DISTORTION:
+                raise CalibrationError(f"distortion coefficient {field} must satisfy |{field}| <= {_MAX_DISTORTION:g}, got {value:g}")
         xi = _as_param(xi, "xi", dtype, device, ())
         if xi < 0:
             raise CalibrationError(f"xi must be >= 0, got {xi.item()}")
-        if len(image_size) != 2 or any(int(s) <= 0 or int(s) != s for s in image_size):
-            raise CalibrationError(f"image_size must be (width, height) positive integers, got {image_size}")
+        if xi > _MAX_XI:
+            raise CalibrationError(f"xi must be <= {_MAX_XI:g}, got {xi.item():g}")
         if camera_from_world is None:
             camera_from_world = look_down_pose(1.0, dtype)
         pose = _as_param(camera_from_world, "camera_from_world", dtype, device, (4, 4))
-        R = pose[:3, :3]
-        eye = torch.eye(3, dtype=dtype, device=pose.device)
-        if not torch.allclose(R @ R.T, eye, atol=1e-5) or torch.linalg.det(R) < 0 or not torch.allclose(
-            pose[3], torch.tensor([0, 0, 0, 1], dtype=dtype, device=pose.device)
-        ):
-            raise CalibrationError("camera_from_world must be a rigid transform [[R, t], [0, 0, 0, 1]] with R a rotation")
-        return cls(K, D, xi, (int(image_size[0]), int(image_size[1])), pose)
+        _check_pose(pose)
+        return cls(K, D, xi, (width, height), pose)
 
     def to(self, device=None, dtype: torch.dtype | None = None) -> "UnifiedCamera":
         """A copy with parameters on ``device`` and of ``dtype``."""

@@ -89,11 +89,14 @@ def parse_training_args(argv, parser: argparse.ArgumentParser) -> tuple[argparse
 
 
 def load_splits(data: str, progress: bool = True):
-    """The dataset ``data`` and its train and test splits; a one-line exit when it cannot be read or lacks either split."""
+    """The dataset ``data`` and its train and test splits, every image decoded once (so a damaged
+    file stops the run now, naming it, not at its first evaluation); a one-line exit when it
+    cannot be read or lacks either split."""
     from .data import get_dataset
 
     with user_errors(f"--data {data}: "):
         dataset = get_dataset(data, progress=progress)
+        dataset.verify_images(progress=progress)
     train, test = dataset.split("train"), dataset.split("test")
     if len(train) == 0 or len(test) == 0:
         sys.exit(f"error: --data {data} needs images in both the 'train' and 'test' splits")

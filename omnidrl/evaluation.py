@@ -27,7 +27,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -319,22 +319,24 @@ def average_precision(scores: Tensor, true_positive: Tensor, num_ground_truth: i
 def multi_person_metrics(
     detections: list[tuple[Tensor, Tensor]],
     ground_truth: list[Tensor],
-    iou: Callable[[Tensor, Tensor], Tensor],
+    iou: Callable[[Tensor, Tensor], Tensor] | Sequence[Callable[[Tensor, Tensor], Tensor]],
     iou_threshold: float = 0.5,
 ) -> dict[str, float]:
     """Precision, recall and AP of detections over images with several people.
 
     ``detections[i]`` is (boxes (D, 5), scores (D,)) of image i, ``ground_truth[i]`` its
     people (G, 5); ``iou(a (D, 1, 5), b (1, G, 5))`` the IoU (D, G) (e.g. :func:`omnidrl.geometry.box_iou`
-    with the camera). Precision and recall count every reported detection.
+    with the camera), or one such function per image (images of several cameras). Precision
+    and recall count every reported detection.
     """
     if len(detections) != len(ground_truth):
         raise ValueError(f"detections ({len(detections)}) and ground_truth ({len(ground_truth)}) must list the same images")
+    ious_of = list(iou) if isinstance(iou, Sequence) else [iou] * len(detections)
     all_scores, all_tp, num_gt = [], [], 0
-    for (boxes, scores), gt in zip(detections, ground_truth):
+    for (boxes, scores), gt, image_iou in zip(detections, ground_truth, ious_of):
         num_gt += gt.shape[0]
         if boxes.shape[0] and gt.shape[0]:
-            ious = iou(boxes[:, None, :], gt[None, :, :])
+            ious = image_iou(boxes[:, None, :], gt[None, :, :])
         else:
             ious = torch.zeros(boxes.shape[0], gt.shape[0])
         all_tp.append(match_detections(scores.cpu(), ious.cpu(), iou_threshold))

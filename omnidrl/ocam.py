@@ -92,7 +92,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .camera import CalibrationError, PosedCamera, UnifiedCamera, _check_points, load_calibration, look_down_pose
+from .camera import CalibrationError, PosedCamera, UnifiedCamera, _check_points, _check_pose, load_calibration, look_down_pose
 from .io import atomic_write
 
 __all__ = [
@@ -112,6 +112,10 @@ CAMERA_FROM_OCAM = ((0.0, 1.0, 0.0), (1.0, 0.0, 0.0), (0.0, 0.0, -1.0))
 _NEWTON_STEPS = 4  # from invpol's start (OCamCalib fits it to ~0.01 px) to rounding error
 _UNPROJECT_SLACK = 1e-6  # relative slack on max_radius, so the field's limit itself unprojects
 _POSE_HEADER = "camera_from_world"
+# sanity bounds of from_ocamcalib (real calibrations lie far inside them)
+_MIN_FOCAL, _MAX_FOCAL = 0.01, 100.0  # |pol[0]|, in units of the larger image side
+_MIN_STRETCH, _MAX_STRETCH = 0.1, 10.0  # the affine c
+_MAX_SHEAR = 1.0  # |d|, |e|
 
 
 class CalibrationFileNotFoundError(CalibrationError, FileNotFoundError):
@@ -209,11 +213,7 @@ def _as_pose(value, dtype: torch.dtype, device) -> Tensor:
     if pose.numel() != 16:
         raise CalibrationError(f"camera_from_world must be 4x4, got {pose.numel()} numbers")
     pose = pose.reshape(4, 4)
-    R = pose[:3, :3]
-    eye = torch.eye(3, dtype=dtype, device=pose.device)
-    bottom = torch.tensor([0, 0, 0, 1], dtype=dtype, device=pose.device)
-    if not torch.allclose(R @ R.T, eye, atol=1e-5) or torch.linalg.det(R) < 0 or not torch.allclose(pose[3], bottom):
-        raise CalibrationError("camera_from_world must be a rigid transform [[R, t], [0, 0, 0, 1]] with R a rotation")
+    _check_pose(pose)
     return pose
 
 
@@ -278,6 +278,12 @@ class OCamCamera(PosedCamera):
             width, height: image size in pixels.
             c, d, e: affine parameters (``c − d e > 0``).
             camera_from_world: (4, 4) rigid pose; :func:`~omnidrl.camera.look_down_pose` (1 m) if omitted.
+
+        Sanity bounds (:class:`~omnidrl.camera.CalibrationError` naming the field otherwise):
+        finite coefficients; ``|pol[0]|`` (the focal length at the centre) from 0.01 to 100
+        times the larger image side; the centre within ``[-height, 2 height]`` (row) and
+        ``[-width, 2 width]`` (column); ``0.1 <= c <= 10``, ``|d|, |e| <= 1``; the pose's
+        translation at most 1000 m long.
         """
         pol_np = _as_vector(pol, "pol")
         if pol_np[0] >= 0:
@@ -289,6 +295,21 @@ class OCamCamera(PosedCamera):
         if c - d * e <= 0:
             raise CalibrationError(f"the affine matrix [[c, d], [e, 1]] must have a positive determinant c - d*e, got {c - d * e}")
         width, height = _as_size(width, "width"), _as_size(height, "height")
+        side = max(width, height)
+        low, high = _MIN_FOCAL * side, _MAX_FOCAL * side
+        if not low <= -pol_np[0] <= high:
+            raise CalibrationError(
+                f"pol[0] (minus the focal length at the centre) must satisfy {low:g} <= |pol[0]| <= {high:g} pixels "
+                f"({_MIN_FOCAL:g} to {_MAX_FOCAL:g} times the larger image side {side}), got {pol_np[0]:g}"
+            )
+        for field, value, size, axis in (("xc", xc, height, "row"), ("yc", yc, width, "column")):
+            if not -size <= value <= 2 * size:
+                raise CalibrationError(f"the centre's {axis} {field} must lie in [{-size}, {2 * size}] (-1 to 2 image sides), got {value:g}")
+        if not _MIN_STRETCH <= c <= _MAX_STRETCH or abs(d) > _MAX_SHEAR or abs(e) > _MAX_SHEAR:
+            raise CalibrationError(
+                f"the affine parameters must satisfy {_MIN_STRETCH:g} <= c <= {_MAX_STRETCH:g}, |d| <= {_MAX_SHEAR:g}, "
+                f"|e| <= {_MAX_SHEAR:g}, got c={c:g}, d={d:g}, e={e:g}"
+            )
         # farthest image corner (pixel edges) from the centre, in the x', y' plane
         inv = np.linalg.inv(np.array([[c, d], [e, 1.0]]))
         corners = np.array([[r, col] for r in (-0.5, height - 0.5) for col in (-0.5, width - 0.5)]) - [xc, yc]

@@ -165,8 +165,9 @@ def log_collected(logger, env: BoxSearchEnv, data: TensorDictBase, step: int, en
     for t in range(one.shape[1]):
         td = one[:, t]
         idx = td.get("image_index")
+        camera = env.camera_of(int(idx[0])) if hasattr(env, "camera_of") else None  # None: pixel boxes (ImageBoxEnv)
         logger.log_transition(
-            td, getattr(env, "camera", None), env.data_images[idx], env.data_boxes[idx], env.data_valid[idx],
+            td, camera, env.data_images[idx], env.data_boxes[idx], env.data_valid[idx],
             step=step - one.shape[1] + t + 1, env_indices=(0,),
         )
 

@@ -80,7 +80,7 @@ def parse_args(argv) -> argparse.Namespace:
 
 
 def dataset_frames(data: str, split: str, show: bool):
-    """Camera, frames iterator and ground-truth list of a dataset's split."""
+    """Cameras, frames ``(name, frame, camera index)``, and the ground truth of a dataset's split."""
     from omnidrl.data import get_dataset
 
     dataset = get_dataset(data, progress=show)
@@ -89,8 +89,9 @@ def dataset_frames(data: str, split: str, show: bool):
         raise ValueError(f"the {split!r} split of {data} has no images")
     boxes, valid = part.boxes()
     truth = [boxes[i][valid[i]] for i in range(len(part))]
-    frames = ((str(part.image_path(i)), _load(part, i)) for i in range(len(part)))
-    return part.camera, frames, truth, len(part)
+    index = part.camera_index.tolist() if part.camera_index is not None else [0] * len(part)
+    frames = ((str(part.image_path(i)), _load(part, i), index[i]) for i in range(len(part)))
+    return part.cameras, frames, truth, len(part)
 
 
 def _load(dataset, i: int):
@@ -131,23 +132,24 @@ def main(argv=None) -> dict:
         if held and not args.overwrite:
             raise ValueError(f"{out} already holds results ({', '.join(held)}): choose another --out or pass --overwrite")
 
-    # the camera, the frames, and (for a dataset or rotated-box annotations) the people to score against
+    # the cameras, the frames, and (for a dataset or rotated-box annotations) the people to score against
     truth = rboxes = None
     try:
         if args.data:
-            camera, frames, truth, total = dataset_frames(args.data, args.split, show)
+            cameras, frames, truth, total = dataset_frames(args.data, args.split, show)
         else:
-            camera = load_camera(args.calibration)
-            frames, total = read_frames(args.input), None
+            cameras = [load_camera(args.calibration)]
+            frames, total = ((name, frame, 0) for name, frame in read_frames(args.input)), None
         if args.rbox_annotations:
             rboxes = {Path(a.file_name).name: a for a in load_rbox_annotations(args.rbox_annotations)}
-        search_camera = camera.scaled(args.scale) if args.scale != 1 else camera
-        detector = Detector.from_checkpoint(args.checkpoint, search_camera, device=args.device, rounds=args.rounds,
-                                            merge_iou=args.merge_iou, select_threshold=args.select_threshold,
-                                            min_score=args.min_score, num_envs=min(64, 6 * args.batch))
+        search_cameras = [c.scaled(args.scale) if args.scale != 1 else c for c in cameras]
+        # one detector per camera (a dataset may have a calibration per image), all with the checkpoint's agent
+        detectors = [Detector.from_checkpoint(args.checkpoint, c, device=args.device, rounds=args.rounds,
+                                              merge_iou=args.merge_iou, select_threshold=args.select_threshold,
+                                              min_score=args.min_score, num_envs=min(64, 6 * args.batch))
+                     for c in search_cameras]
     except (FileNotFoundError, ValueError, CalibrationError) as exc:
         sys.exit(f"error: {exc}")
-    scale = (search_camera.width / camera.width, search_camera.height / camera.height)
     if args.images:
         frames, total = islice(frames, args.images), min(total or args.images, args.images)
 
@@ -156,17 +158,18 @@ def main(argv=None) -> dict:
     if not args.no_record:
         logger = RerunLogger(out.name, out.parent, spawn=args.rerun_spawn, connect=args.rerun_connect,
                              file_name="detections.rrd", blueprint=detection_blueprint())
-    iou_camera = search_camera.to("cpu", torch.float64)
-    results, scored_truth, failed, people, start = [], [], [], 0, time.perf_counter()
+    iou_cameras = [c.to("cpu", torch.float64) for c in search_cameras]
+    results, scored_truth, result_iou, failed, people, start = [], [], [], [], 0, time.perf_counter()
     outlines, annotated = [], []  # with --rbox-annotations: each annotated frame's outlines and scores, and its people
     done = 0
     bar = tqdm(total=total, desc="detecting", unit="frame", disable=not show)
     status = 0
 
-    def search(batch: list[tuple[int, str, torch.Tensor]], jsonl) -> None:
+    def search(k: int, batch: list[tuple[int, str, torch.Tensor]], jsonl) -> None:
         nonlocal people, done
+        camera, scale = search_cameras[k], (search_cameras[k].width / cameras[k].width, search_cameras[k].height / cameras[k].height)
         images = torch.stack([f for _, _, f in batch])
-        for (index, name, image), dets in zip(batch, detector.detect(images)):
+        for (index, name, image), dets in zip(batch, detectors[k].detect(images)):
             jsonl.write(json.dumps({"frame": index, "source": name, "detections": [d.to_json(scale) for d in dets]}) + "\n")
             jsonl.flush()
             if rboxes is not None and Path(name).name in rboxes:
@@ -174,20 +177,22 @@ def main(argv=None) -> dict:
                 annotated.append(rboxes[Path(name).name].rboxes)
             boxes = torch.tensor([d.box for d in dets], dtype=torch.float64).reshape(-1, 5)
             scores = torch.tensor([d.score for d in dets], dtype=torch.float64)
-            results.append((boxes, scores))
             gt = truth[index] if truth is not None else None
             if gt is not None:
+                results.append((boxes, scores))
                 scored_truth.append(gt)
+                result_iou.append(lambda a, b, cam=iou_cameras[k]: box_iou(cam, a, b))
             if logger is not None:
-                logger.log_detections(index, image, search_camera, boxes, scores.tolist(), name=name, gt_boxes=gt)
+                logger.log_detections(index, image, camera, boxes, scores.tolist(), name=name, gt_boxes=gt)
             people += len(dets)
             done += 1
         bar.set_postfix(people=people, failed=len(failed))
 
     with open(out / "detections.jsonl", "w", encoding="utf-8") as jsonl:
         try:
-            pending = []
-            for index, (name, frame) in enumerate(frames):
+            pending: dict[int, list] = {}
+            for index, (name, frame, k) in enumerate(frames):
+                camera = cameras[k]
                 problem = frame if isinstance(frame, FrameError) else None
                 if problem is None and tuple(frame.shape[-2:]) != (camera.height, camera.width):
                     problem = FrameError(f"{name}: the frame is {frame.shape[-1]}x{frame.shape[-2]} pixels but the "
@@ -197,14 +202,13 @@ def main(argv=None) -> dict:
                     print(f"error: {problem}", file=sys.stderr)
                     failed.append({"frame": index, "source": name, "error": str(problem)})
                     continue
-                if search_camera is not camera:
-                    frame = resize(frame, search_camera)
-                pending.append((index, name, frame))
-                if len(pending) == args.batch:
-                    search(pending, jsonl)
-                    pending = []
-            if pending:
-                search(pending, jsonl)
+                if search_cameras[k] is not camera:
+                    frame = resize(frame, search_cameras[k])
+                pending.setdefault(k, []).append((index, name, frame))
+                if len(pending[k]) == args.batch:
+                    search(k, pending.pop(k), jsonl)
+            for k, batch in pending.items():
+                search(k, batch, jsonl)
         except KeyboardInterrupt:
             print(f"\ninterrupted after {done} frame(s)", file=sys.stderr)
             status = 130
@@ -214,11 +218,11 @@ def main(argv=None) -> dict:
                 logger.close()
     elapsed = time.perf_counter() - start
     metrics = {"frames": done, "failed_frames": failed, "detections": people, "seconds": elapsed,
-               "frames_per_s": done / elapsed if elapsed else 0.0, "net_evals_per_frame": detector.net_evals / max(done, 1),
+               "frames_per_s": done / elapsed if elapsed else 0.0, "net_evals_per_frame": sum(d.net_evals for d in detectors) / max(done, 1),
                "checkpoint": str(args.checkpoint), "input": args.input or f"{args.data}:{args.split}", "device": args.device,
                "batch": args.batch, "rounds": args.rounds, "merge_iou": args.merge_iou}
     if truth is not None and done:
-        scored = multi_person_metrics(results, scored_truth, lambda a, b: box_iou(iou_camera, a, b), iou_threshold=0.5)
+        scored = multi_person_metrics(results, scored_truth, result_iou, iou_threshold=0.5)
         metrics.update(scored)
         print(f"precision {scored['precision']:.3f}  recall {scored['recall']:.3f}  AP50 {scored['ap50']:.3f}  "
               f"({int(scored['true_positives'])} of {int(scored['people'])} people, {int(scored['detections'])} detections)")

@@ -72,12 +72,13 @@ def main(argv=None) -> dict:
         dataset = get_dataset(data)
         test_set = dataset.split(args.split)
     if args.min_people > 0:
-        test_set = type(test_set)(test_set.root, test_set.camera, [r for r in test_set.records if len(r.people) >= args.min_people],
-                                  f"{test_set.name}[people>={args.min_people}]", test_set.meta)
+        test_set = test_set.subset([r for r in test_set.records if len(r.people) >= args.min_people],
+                                   f"{test_set.name}[people>={args.min_people}]")
     test_set = first_images(test_set, args.images)
     if len(test_set) == 0:
         sys.exit(f"error: the {args.split!r} split of {data} has no images")
-    unwarper = Unwarper(dataset.camera) if kind == "panorama" else None
+    with user_errors(f"--data {data}: "):
+        unwarper = Unwarper(dataset.camera) if kind == "panorama" else None
     with user_errors(f"preset {preset.name!r}: "):  # a preset value the environment rejects (e.g. from --set)
         env = make_env(test_set, preset, kind=kind, mode="eval", num_envs=min(args.num_envs, 6 * len(test_set)),
                        device=args.device, unwarper=unwarper)

@@ -1,4 +1,4 @@
-"""Render a synthetic omnidirectional pedestrian dataset into a folder (omnidrl dataset format, v1).
+"""Render a synthetic omnidirectional pedestrian dataset into a folder (omnidrl dataset format).
 
     python recipes/make_dataset.py --out data/synth --num-images 921 --seed 0
     python recipes/make_dataset.py --out data/crowd --num-images 300 --seed 1 --people 0 4 \\
@@ -6,13 +6,22 @@
     python recipes/make_dataset.py --out data/dr --num-images 2000 --seed 2 --people 1 4 --randomise
     python recipes/make_dataset.py --out data/ceiling --num-images 1000 --seed 3 --people 1 8 --image-size 512 \\
         --camera fisheye --lens equidistant equisolid stereographic --fov 180 200 --camera-height 2.2 3.5 --randomise
+    python recipes/make_dataset.py --out data/ceilings --num-images 1000 --seed 4 --people 1 8 --image-size 512 \
+        --camera fisheye --lens equidistant equisolid --camera-pool 8 --randomise   # 8 cameras, one per image
 
-Calibration options take one number (used as is) or two (a range the dataset's single
-camera is drawn from, with the seed). ``--camera catadioptric`` (the default) is the
-robot's mirror camera (``--xi``, ``--focal``, ``--k1`` ...); ``--camera fisheye`` a fisheye on
-the ceiling looking straight down, built from its image circle (``--lens``, ``--fov``,
-``--circle-radius``, ``--circle-shift``). ``--randomise`` renders with every variety option
-on (``RenderConfig.randomised``). The result loads with ``omnidrl.data.dataset.load_dataset``.
+Calibration options take one number (used as is) or two (a range the dataset's camera is
+drawn from, with the seed); ``--camera-pool K`` draws K cameras from those ranges and
+renders each image with one of them (a format-2 dataset, a camera per image).
+``--camera catadioptric`` (the default) is the robot's mirror camera (``--xi``, ``--focal``,
+``--k1`` ...); ``--camera fisheye`` a fisheye on the ceiling looking straight down, built
+from its image circle (``--lens``, ``--fov``, ``--circle-radius``, ``--circle-shift``).
+``--randomise`` renders with every variety option on (``RenderConfig.randomised``).
+
+The build goes to the hidden folder ``.<out>.partial`` beside ``--out`` and is renamed into
+place when complete. A second run with the same arguments has nothing to do, or resumes an
+interrupted build; an ``--out`` holding another dataset, or a build of other arguments in
+progress or interrupted, is refused (``--overwrite`` replaces a dataset, or discards an
+interrupted build). The result loads with ``omnidrl.data.dataset.load_dataset``.
 """
 
 from __future__ import annotations
@@ -20,8 +29,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from omnidrl.data.dataset import build_synthetic, sample_camera, sample_fisheye_camera
-from omnidrl.data.render import ceiling_fields
+from omnidrl.data.dataset import build_synthetic
 from omnidrl.lenses import LENS_LAWS
 
 CATADIOPTRIC = {"xi": [0.9], "focal": None, "camera_height": [1.3], "k1": [0.0], "k2": [0.0], "p1": [0.0], "p2": [0.0]}
@@ -52,6 +60,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--camera", choices=("catadioptric", "fisheye"), default="catadioptric",
                    help="the robot's catadioptric camera, or a fisheye on the ceiling looking down")
+    p.add_argument("--camera-pool", type=int, default=0, metavar="K",
+                   help="draw K cameras from the calibration ranges, each image rendered with one of them (0: one camera)")
     calib = p.add_argument_group("calibration (one value, or LOW HIGH to draw from a range)")
     for flag, unit in (
         ("--xi", "catadioptric: mirror parameter (default 0.9)"),
@@ -80,60 +90,53 @@ def parse_args(argv=None) -> argparse.Namespace:
     for name, default in own.items():
         if getattr(args, name) is None:
             setattr(args, name, default)
+    if args.camera_pool < 0:
+        p.error(f"--camera-pool must be >= 0, got {args.camera_pool}")
     return args
 
 
 def render(args: argparse.Namespace):
-    overrides, meta = {}, {}
+    overrides = {}
     if args.camera == "fisheye":
-        camera, drawn = sample_fisheye_camera(
-            args.image_size, args.seed, lens=args.lens, fov=value_or_range(args.fov),
-            height=value_or_range(args.camera_height), radius=value_or_range(args.circle_radius), shift=value_or_range(args.circle_shift),
-        )
-        overrides.update(ceiling_fields(drawn["height"], drawn["fov_deg"]), person_rho=(0.5, 5.0))
-        meta["camera"] = drawn
+        params = dict(lens=args.lens, fov=value_or_range(args.fov), height=value_or_range(args.camera_height),
+                      radius=value_or_range(args.circle_radius), shift=value_or_range(args.circle_shift))
+        overrides["person_rho"] = (0.5, 5.0)
     else:
-        camera = sample_camera(
-            args.image_size,
-            args.seed,
-            xi=value_or_range(args.xi),
-            focal=None if args.focal is None else value_or_range(args.focal),
-            height=value_or_range(args.camera_height),
-            k1=value_or_range(args.k1),
-            k2=value_or_range(args.k2),
-            p1=value_or_range(args.p1),
-            p2=value_or_range(args.p2),
-        )
+        params = dict(xi=value_or_range(args.xi), focal=None if args.focal is None else value_or_range(args.focal),
+                      height=value_or_range(args.camera_height), k1=value_or_range(args.k1), k2=value_or_range(args.k2),
+                      p1=value_or_range(args.p1), p2=value_or_range(args.p2))
     if args.room_style is not None:
         overrides["room_style"] = args.room_style
     if args.person_rho is not None:
         overrides["person_rho"] = tuple(args.person_rho)
-    dataset = build_synthetic(
+    return build_synthetic(
         args.out,
         args.num_images,
         args.seed,
         image_size=args.image_size,
         num_people=tuple(args.people),
-        camera=camera,
+        camera=args.camera,
+        camera_params=params,
+        camera_pool=args.camera_pool,
         test_fraction=args.test_fraction,
         val_fraction=args.val_fraction,
         image_format=args.image_format,
         name=args.name,
-        meta=meta,
         overwrite=args.overwrite,
         progress=True,
         randomise=args.randomise,
         **overrides,
     )
-    return dataset
 
 
 def main(argv=None) -> None:
     args = parse_args(argv)
     try:
         dataset = render(args)
-    except (ValueError, FileExistsError) as exc:  # bad settings or an existing dataset: one message, no traceback
+    except (ValueError, FileExistsError) as exc:  # bad settings, another dataset or build there: one message, no traceback
         sys.exit(f"error: {exc}")
+    except KeyboardInterrupt:
+        sys.exit(f"interrupted: run the same command again to resume the build of {args.out}")
     print(dataset)
 
 

@@ -239,8 +239,8 @@ def test_bad_annotation_file(written, tmp_path):
     out = written[0]
     path = out / "annotations.json"
     doc = json.loads(path.read_text())
-    path.write_text(json.dumps({**doc, "version": 2}))
-    with pytest.raises(DatasetError, match="version 2 is not supported"):
+    path.write_text(json.dumps({**doc, "version": 3}))
+    with pytest.raises(DatasetError, match="version 3 is not supported"):
         load_dataset(out)
     path.write_text(json.dumps({**doc, "format": "coco"}))
     with pytest.raises(DatasetError, match="'format' must be"):
@@ -302,34 +302,41 @@ def test_get_dataset_paths_and_names(written):
     assert ds.BUILTIN_DATASETS["synth-921"].test_fraction == 0.3
 
 
-def test_builtin_cache_and_atomic_build(tmp_path, camera, monkeypatch):
+def test_builtin_cache_and_atomic_build(tmp_path, monkeypatch, one_thread):
     spec = DatasetSpec(num_images=3, image_size=SIZE, num_people=(0, 2), seed=5)
     monkeypatch.setitem(ds.BUILTIN_DATASETS, "tiny", spec)
-    calls = []
+    reference = ds.build_synthetic(tmp_path / "reference", 3, 5, image_size=SIZE, num_people=(0, 2), progress=False)
+    renders = []
+    original = render.SceneRenderer.render
+    monkeypatch.setattr(render.SceneRenderer, "render", lambda self, seed: renders.append(seed) or original(self, seed))
+    add = ds._DatasetWriter.add
 
-    def fake_build(out_dir, num_images, seed, **kw):
-        calls.append(out_dir)
-        records = make_records()[:num_images]
-        images = make_images(camera, records, seed)
-        if len(calls) == 1:  # the first build is interrupted half way
-            write_dataset(out_dir, camera, records[:1], images[:1], progress=False)
-            (out_dir / "annotations.json").unlink()
+    def interrupted(self, record, image):
+        if len(self.records) == 1:  # the first build is interrupted after its first image
             raise KeyboardInterrupt
-        return write_dataset(out_dir, camera, records, images, progress=False, name=kw["name"], meta=kw["meta"])
+        add(self, record, image)
 
-    monkeypatch.setattr(ds, "build_synthetic", fake_build)
+    monkeypatch.setattr(ds._DatasetWriter, "add", interrupted)
     cache = tmp_path / "cache"
+    legacy = cache / ".tiny.partial-k2j4x1"  # what builds of earlier versions left behind
+    legacy.mkdir(parents=True)
     with pytest.raises(KeyboardInterrupt):
         get_dataset("tiny", cache_dir=cache, progress=False)
-    assert list(cache.iterdir()) == []  # the partial build was removed and never named "tiny"
-    assert calls[0].parent == cache and calls[0].name.startswith(".tiny.")
+    # nothing is named "tiny" before it is complete; the partial build stays to be resumed
+    assert sorted(p.name for p in cache.iterdir()) == [".tiny.partial", ".tiny.partial-k2j4x1"]
+    assert not (cache / ".tiny.partial" / "annotations.json").exists()
+    monkeypatch.setattr(ds._DatasetWriter, "add", add)
+    renders.clear()
     data = get_dataset("tiny", cache_dir=cache, progress=False)
+    assert len(renders) == 2  # resumed: the image written before the interruption is kept
     assert data.root == cache / "tiny" and data.name == "tiny" and len(data) == 3
-    assert [p.name for p in cache.iterdir()] == ["tiny"]
+    assert data.records == reference.records and torch.equal(data.load_images(), reference.load_images())
+    assert [p.name for p in cache.iterdir()] == ["tiny"]  # the old leftover is gone too
+    assert sorted(p.name for p in (cache / "tiny").iterdir()) == ["annotations.json", "build.json", "calibration.yaml", "images"]
     assert get_dataset("tiny", cache_dir=cache).records == data.records
-    assert len(calls) == 2  # reused, not rebuilt
+    assert len(renders) == 2  # reused, not rebuilt
     monkeypatch.setenv("OMNIDRL_CACHE", str(cache))
-    assert get_dataset("tiny").root == cache / "tiny" and len(calls) == 2
+    assert get_dataset("tiny").root == cache / "tiny" and len(renders) == 2
     # a cached build whose settings differ from the registered spec is not silently reused
     monkeypatch.setitem(ds.BUILTIN_DATASETS, "tiny", DatasetSpec(3, SIZE, (0, 2), seed=6))
     with pytest.raises(DatasetError, match="other settings"):
@@ -403,17 +410,29 @@ def test_published_builtins_keep_their_spec_json():
 def test_randomised_builtins():
     dr, ceiling = ds.BUILTIN_DATASETS["synth-dr"], ds.BUILTIN_DATASETS["synth-ceiling"]
     assert dr.randomise and dr.camera == "catadioptric" and dr.num_people == (1, 4) and dr.description
-    assert ds._spec_json(dr)["randomise"] is True and "camera" not in ds._spec_json(dr)
-    camera, overrides, meta = ds._builtin_setup(dr)
-    assert camera is None and overrides == {} and meta == {}
-    assert ceiling.randomise and ceiling.camera == "fisheye" and ceiling.image_size in (512, 640) and ceiling.num_people[1] >= 6
-    camera, overrides, meta = ds._builtin_setup(ceiling)
-    assert isinstance(camera, OCamCamera) and camera.image_size == (ceiling.image_size,) * 2
-    height = meta["camera"]["height"]
-    assert 2.2 <= height <= 3.5 and camera.center[2].item() == pytest.approx(height)
-    assert 180 <= meta["camera"]["fov_deg"] <= 200 and overrides["body_angle_deg"] == 0.0
-    assert overrides["room_height"][0] > height and overrides["sitting_fraction"] > 0
-    render.RenderConfig.randomised(image_size=ceiling.image_size, num_people=ceiling.num_people, **overrides)  # valid
+    assert ds._spec_json(dr) == {"num_images": 1500, "image_size": 640, "num_people": [1, 4], "seed": 2017, "test_fraction": 0.2,
+                                 "val_fraction": 0.0, "randomise": True}
+    kwargs = ds._builtin_kwargs(dr)
+    assert kwargs["camera"] is None and kwargs["camera_params"] is None and kwargs["camera_pool"] == 0 and kwargs["randomise"]
+    assert ceiling.randomise and ceiling.camera == "fisheye" and ceiling.image_size == 512 and ceiling.num_people == (1, 8)
+    assert ceiling.camera_pool == 8 and dict(ceiling.render)["person_rho"] == (0.5, 4.5)
+    params = dict(ceiling.camera_params)
+    assert params == {"lens": ("equidistant", "equisolid", "stereographic"), "fov": (180.0, 200.0), "height": (2.2, 3.5),
+                      "radius": (0.95, 1.0), "shift": (-0.01, 0.01)}
+    # the rest of the ceiling preset is as it was
+    assert (ceiling.num_images, ceiling.seed, ceiling.test_fraction) == (1500, 2021, 0.2)
+    assert dict(ceiling.render) == {"person_rho": (0.5, 4.5), "sitting_fraction": 0.35, "bending_fraction": 0.1,
+                                    "room_styles": ("meeting", "meeting", "canteen", "office", "lab")}
+    cameras, fields, drawn = ds._draw_cameras("fisheye", params, 8, ceiling.image_size, ceiling.seed)
+    assert list(cameras) == [f"cam{k:02d}" for k in range(8)]
+    assert len({d["lens"] for d in drawn.values()}) > 1 and len({round(d["height"], 6) for d in drawn.values()}) == 8
+    for name, camera in cameras.items():
+        assert isinstance(camera, OCamCamera) and camera.image_size == (512, 512)
+        height = drawn[name]["height"]
+        assert 2.2 <= height <= 3.5 and camera.center[2].item() == pytest.approx(height)
+        assert 180 <= drawn[name]["fov_deg"] <= 200 and fields[name]["body_angle_deg"] == 0.0
+        assert fields[name]["room_height"][0] > height
+        render.RenderConfig.randomised(image_size=512, num_people=ceiling.num_people, **{**fields[name], **dict(ceiling.render)})
 
 
 def test_fisheye_builtin_is_generated_and_cached(tmp_path, monkeypatch, one_thread):
@@ -421,7 +440,7 @@ def test_fisheye_builtin_is_generated_and_cached(tmp_path, monkeypatch, one_thre
                        camera_params=(("fov", (185.0, 195.0)), ("height", 2.4)), randomise=True, render=(("sitting_fraction", 0.5),))
     monkeypatch.setitem(ds.BUILTIN_DATASETS, "tiny-ceiling", spec)
     data = get_dataset("tiny-ceiling", cache_dir=tmp_path, progress=False)
-    assert (data.root / "calib_results.txt").is_file() and isinstance(data.camera, OCamCamera)
+    assert (data.root / "calib_results.txt").is_file() and isinstance(data.camera, OCamCamera) and data.camera_index is None
     assert data.camera.center[2].item() == pytest.approx(2.4) and data.meta["camera"]["height"] == 2.4
     assert data.meta["builtin"] == ds._spec_json(spec) and data.meta["generator"]["render_config"]["clothing_variety"] is True
     assert len(data) == 2 and all(t.startswith("pose:") for r in data.records for p in r.people for t in p.tags)

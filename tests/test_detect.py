@@ -353,3 +353,28 @@ def test_detect_recipe_scaled_and_scored_against_rotated_boxes(workspace, cam, c
     with pytest.raises(SystemExit):
         run_detect("--checkpoint", workspace / "multitask-omni.pt", "--data", workspace / "data", "--rbox-annotations", "x.json")
     assert "--rbox-annotations goes with --input" in capsys.readouterr().err
+
+
+def test_detect_and_evaluate_on_a_dataset_with_a_camera_per_image(workspace, cam):
+    """A version-2 dataset of two calibrations: each frame is searched through its own camera."""
+    from omnidrl.data.dataset import ImageRecord, PersonRecord, write_dataset
+
+    f = 0.3 * SIZE
+    other = UnifiedCamera.from_opencv([[f, 0, SIZE / 2], [0, f, SIZE / 2], [0, 0, 1]], [0, 0, 0, 0], 0.9, (SIZE, SIZE), look_down_pose(1.3))
+    records = [ImageRecord(file=f"{k}.png", split="test", camera=("a", "b")[k % 2], people=[PersonRecord(box=PEOPLE[k])])
+               for k in range(3)]
+    images = [painted((cam, other)[k % 2], PEOPLE[k : k + 1]) for k in range(3)]
+    write_dataset(workspace / "two-cams", {"a": cam, "b": other}, records, images, progress=False, name="two-cams")
+    m = run_detect("--checkpoint", workspace / "multitask-omni.pt", "--data", workspace / "two-cams",
+                   "--out", workspace / "out-two-cams", "--no-record")
+    assert m["images"] == 3 and m["people"] == 3 and m["frames"] == 3
+    lines = [json.loads(x) for x in (workspace / "out-two-cams" / "detections.jsonl").read_text().splitlines()]
+    assert sorted(ln["frame"] for ln in lines) == [0, 1, 2]
+    sys.path.insert(0, str(REPO / "recipes"))
+    try:
+        import evaluate
+    finally:
+        sys.path.pop(0)
+    metrics = evaluate.main(["--checkpoint", str(workspace / "multitask-omni.pt"), "--data", str(workspace / "two-cams"),
+                             "--no-record", "--out", str(workspace / "eval-two-cams")])
+    assert metrics["images"] == 3

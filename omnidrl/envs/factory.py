@@ -35,13 +35,31 @@ def env_options(config: Config, kind: str = "omni") -> dict[str, Any]:
     return options
 
 
+def _dataset_cameras(dataset) -> tuple[list, torch.Tensor | None]:
+    """``(cameras, camera_index)`` of ``dataset``: an :class:`~omnidrl.data.OmniDataset`'s, or the one
+    ``camera`` of an object that has no ``cameras`` (a minimal stand-in: ``boxes``, ``load_images``, ``camera``)."""
+    if hasattr(dataset, "cameras"):
+        return list(dataset.cameras), dataset.camera_index
+    return [dataset.camera], None
+
+
+def _single_camera(dataset, kind: str):
+    """The one camera of ``dataset``; a clear error for a dataset of several (environments of ``kind`` take one)."""
+    cameras, _ = _dataset_cameras(dataset)
+    if len(cameras) > 1:
+        raise ValueError(f"kind={kind!r} needs a dataset of one camera, but {dataset.name!r} holds {len(cameras)} "
+                         f"(one per image); use kind='omni', which takes each image's camera")
+    return cameras[0]
+
+
 def make_env(dataset, config: Config, *, kind: str = "omni", mode: str = "train", num_envs: int | None = None,
              device: str | torch.device = "cpu", seed: int = 0, unwarper=None, images: torch.Tensor | None = None) -> BoxSearchEnv:
     """An environment over ``dataset`` (an :class:`omnidrl.data.OmniDataset`).
 
-    ``kind``: ``"omni"`` (:class:`OmniDetectionEnv`), ``"image"`` (Caicedo on the distorted
-    image, "SotA") or ``"panorama"`` (Caicedo on the unwarped panorama, "SotAU"; needs
-    ``unwarper``). ``images``: the dataset's images if already loaded.
+    ``kind``: ``"omni"`` (:class:`OmniDetectionEnv`, over all the dataset's cameras, each
+    image with its own), ``"image"`` (Caicedo on the distorted image, "SotA") or
+    ``"panorama"`` (Caicedo on the unwarped panorama, "SotAU"; needs ``unwarper``); those two
+    need a dataset of one camera. ``images``: the dataset's images if already loaded.
     """
     if kind not in ENV_KINDS:
         raise ValueError(f"kind must be one of {ENV_KINDS}, got {kind!r}")
@@ -53,9 +71,11 @@ def make_env(dataset, config: Config, *, kind: str = "omni", mode: str = "train"
     elif images.shape[0] != len(dataset):
         raise ValueError(f"images holds {images.shape[0]} images but the dataset {len(dataset)}")
     if kind == "omni":
-        return OmniDetectionEnv(dataset.camera, images, boxes, valid, **common)
+        cameras, camera_index = _dataset_cameras(dataset)
+        return OmniDetectionEnv(cameras, images, boxes, valid, camera_index=camera_index, **common)
+    camera = _single_camera(dataset, kind)
     if kind == "image":
-        return ImageBoxEnv.distorted(dataset.camera, images, boxes, valid, **common)
+        return ImageBoxEnv.distorted(camera, images, boxes, valid, **common)
     if unwarper is None:
         raise ValueError("kind='panorama' needs an unwarper")
     return ImageBoxEnv.panorama(unwarper, images, boxes, valid, **common)
@@ -83,7 +103,7 @@ class EnvFactory:
         from ..data.unwarp import Unwarper
 
         dataset = get_dataset(self.data, progress=False).split(self.split)
-        unwarper = Unwarper(dataset.camera) if self.kind == "panorama" else None
+        unwarper = Unwarper(_single_camera(dataset, self.kind)) if self.kind == "panorama" else None
         return make_env(dataset, self.config, kind=self.kind, mode=self.mode, num_envs=self.num_envs,
                         device=self.device, seed=self.seed, unwarper=unwarper)
 
@@ -92,4 +112,4 @@ def first_images(dataset, n: int):
     """The dataset restricted to its first ``n`` records (all when n <= 0)."""
     if n <= 0 or n >= len(dataset):
         return dataset
-    return type(dataset)(dataset.root, dataset.camera, dataset.records[:n], f"{dataset.name}[:{n}]", dataset.meta)
+    return dataset.subset(dataset.records[:n], f"{dataset.name}[:{n}]")
