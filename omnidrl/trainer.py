@@ -172,6 +172,11 @@ def log_collected(logger, env: BoxSearchEnv, data: TensorDictBase, step: int, en
         )
 
 
+def _scalar(value):
+    """A float of a number or one-element tensor (e.g. EGreedyModule's ``eps`` buffer), None stays None."""
+    return None if value is None else float(value)
+
+
 @contextmanager
 def terminate_as_interrupt():
     """Within the block, SIGTERM raises :class:`KeyboardInterrupt` as Ctrl-C does (so both checkpoint)."""
@@ -329,7 +334,10 @@ class Trainer:
                             self.update(self.buffer.sample().to(self.device))
                         collector.update_policy_weights_()
                     if self.logger is not None:
+                        guided = self.schedules.get("guided")
                         self.logger.log_update(self.frames, temperature=getattr(temperature, "temperature", None),
+                                               epsilon=_scalar(getattr(temperature, "eps", None)),
+                                               guided_probability=getattr(guided, "probability", None),
                                                lr=self.learner.optimizer.param_groups[0]["lr"], replay_fill=len(self.buffer),
                                                updates=self.updates, mean_q=data["chosen_action_value"].mean().item(), **self.stats)
                     episode_reward = data["next", "reward"][data["next", "done"]].float()

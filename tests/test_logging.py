@@ -23,13 +23,14 @@ import numpy as np
 import pyarrow as pa
 import pytest
 import rerun as rr
+import rerun.blueprint as rrb
 import torch
 from rerun.chunk import RrdReader
 from tensordict import TensorDict
 from torchrl.record.loggers import Logger
 
 from omnidrl.camera import UnifiedCamera, look_down_pose
-from omnidrl.logging import DEFAULT_ACTION_NAMES, RerunLogger, boxes3d_arrays
+from omnidrl.logging import DEFAULT_ACTION_NAMES, RerunLogger, boxes3d_arrays, default_blueprint, detection_blueprint
 from omnidrl.logging.rerun_logger import PIXEL_OFFSET
 
 HEIGHT = 2.5  # camera height (m)
@@ -208,7 +209,7 @@ def test_transition_recording(tmp_path, camera):
         assert rot[0]["angle"] == pytest.approx(beta, abs=1e-6)
     gt3d = column(rows, "/world/env_0/ground_truth", "Boxes3D:centers")
     assert len(gt3d) == 2 and len(gt3d[0]) == 2  # two episodes, both people of env 0's image
-    assert column(rows, "/world/env_0/ground_truth", "Boxes3D:labels")[0] == ["person 0", "person 1"]
+    assert column(rows, "/world/env_0/ground_truth", "Points3D:labels")[0] == ["person 0", "person 1"]
     assert len(column(rows, "/world/env_2/ground_truth", "Clear:is_recursive")) == 2  # env 2 has nobody
 
     # distorted outlines, closed, in Rerun's image coordinates (pixel centres at +0.5)
@@ -221,7 +222,7 @@ def test_transition_recording(tmp_path, camera):
         rho, beta, z, w, h = td["box"][0].tolist()
         u, v = hand_pixel(rho * math.cos(beta), rho * math.sin(beta), z)  # middle of the bottom edge
         np.testing.assert_allclose(loop[4], [u + 0.5, v + 0.5], atol=1e-3)
-    labels = column(rows, "/image/env_0/agent", "LineStrips2D:labels")
+    labels = column(rows, "/image/env_0/agent", "Points2D:labels")
     assert labels[0] == [f"agent (IoU {float(transitions[0]['iou'][0, 0]):.2f})"]
     gt_strips = column(rows, "/image/env_0/ground_truth", "LineStrips2D:strips")
     assert len(gt_strips) == 2 and len(gt_strips[0]) == 2
@@ -235,10 +236,14 @@ def test_transition_recording(tmp_path, camera):
     final = transitions[3]["next", "box"][0].tolist()
     np.testing.assert_allclose(paths[4][0][-1], [final[0] * math.cos(final[1]), final[0] * math.sin(final[1]), final[2] + final[4] / 2], atol=1e-6)
 
-    # the camera: viewpoint and mirror axis down to the floor, floor static
+    # the camera: viewpoint and mirror axis down to the floor
     assert column(rows, "/world/camera/viewpoint", "Points3D:positions") == [[[0.0, 0.0, HEIGHT]]]
     np.testing.assert_allclose(column(rows, "/world/camera/mirror_axis", "Arrows3D:vectors"), [[[0.0, 0.0, -HEIGHT]]], atol=1e-6)
-    assert len(column(rows, "/world/floor", "LineStrips3D:strips")) == 1
+    # the floor grid grows to a whole metre beyond the scene: the farthest coordinate is a corner of
+    # person 1 of env 0 (rho 2, beta -1, w 0.5): y = -2 sin 1 - 0.25 cos 1 ≈ -1.82 → lines at -2..2 m
+    floors = column(rows, "/world/floor", "LineStrips3D:strips")
+    last = np.array([p for strip in floors[-1] for p in strip])
+    assert np.abs(last[:, :2]).max() == 2.0 and len(floors[-1]) == 2 * 5  # lines at -2..2 in x and in y
 
 
 def test_throttling_and_inferred_episodes(tmp_path, camera):
@@ -270,13 +275,14 @@ def test_update_eval_and_torchrl_interface(tmp_path):
         logger.log_histogram("q", [0.0, 0.0, 1.0, 1.0, 1.0, 2.0], step=5, bins=3)
         logger.log_hparams({"lr": 1e-4, "net": {"width": 64}})
     rows = read_rrd(logger.path)
-    np.testing.assert_allclose([v[0] for v in column(rows, "/train/dqn_loss", "Scalars:scalars")], [0, 0.5, 1.0, 1.5, 2.0])
-    for name in ("classification_loss", "mean_q", "temperature", "lr", "replay_fill"):
-        assert len(column(rows, f"/train/{name}", "Scalars:scalars")) == 5
-        assert column(rows, f"/train/{name}", "SeriesLines:names") == [[name]]
-    assert timeline(rows, "/train/mean_q", "Scalars:scalars", "step") == [0, 1, 2, 3, 4]
-    assert column(rows, "/eval/avg_iou", "Scalars:scalars") == [[0.72]]
-    assert column(rows, "/eval/correct", "Scalars:scalars") == [[pytest.approx(0.865)]]
+    np.testing.assert_allclose([v[0] for v in column(rows, "/train/loss/dqn_loss", "Scalars:scalars")], [0, 0.5, 1.0, 1.5, 2.0])
+    for path, legend in (("loss/classification_loss", "classification loss"), ("q/mean_q", "mean Q"),
+                         ("schedule/temperature", "temperature"), ("optim/lr", "learning rate"), ("count/replay_fill", "replay fill")):
+        assert len(column(rows, f"/train/{path}", "Scalars:scalars")) == 5
+        assert column(rows, f"/train/{path}", "SeriesLines:names") == [[legend]]
+    assert timeline(rows, "/train/q/mean_q", "Scalars:scalars", "step") == [0, 1, 2, 3, 4]
+    assert column(rows, "/eval/iou/avg_iou", "Scalars:scalars") == [[0.72]]
+    assert column(rows, "/eval/other/correct", "Scalars:scalars") == [[pytest.approx(0.865)]]  # not a metric name of omnidrl.evaluation
     assert column(rows, "/time/fps", "Scalars:scalars") == [[100.0]]
     assert timeline(rows, r"/custom\ value", "Scalars:scalars", "step") == [5]  # the last step set
     assert column(rows, r"/custom\ value", "SeriesLines:names") == [["custom value"]]
@@ -285,6 +291,153 @@ def test_update_eval_and_torchrl_interface(tmp_path):
     np.testing.assert_allclose(column(rows, "/histograms/q", "BarChart:abscissa")[0][0]["buffer"], [1 / 3, 1, 5 / 3])
     text = column(rows, "/hparams", "TextDocument:text")[0][0]
     assert "| `lr` | `0.0001` |" in text and "| `net.width` | `64` |" in text
+
+
+def test_masked_q_values_are_logged_as_gaps(tmp_path, camera):
+    """QValueActor gives an action forbidden by the env's mask the lowest float32: the plot gets a gap (NaN)."""
+    td = make_transition(0)
+    lowest = torch.finfo(torch.float32).min  # about -3.4e38
+    values = td["action_value"].clone()
+    values[0, 1], values[0, 8] = lowest, float("-inf")
+    td["action_value"] = values
+    with RerunLogger("run", tmp_path) as logger:
+        logger.log_transition(td, camera, smooth_images(N), GT_BOXES, GT_VALID, step=0)
+        logger.log_update(0, mean_q=lowest, dqn_loss=float("inf"), lr=1e-4)
+        logger.log_scalar("train/custom", -1e38, step=0)
+    rows = read_rrd(logger.path)
+    q = np.array(column(rows, "/agent/env_0/q_values", "Scalars:scalars")[0], dtype=np.float64)
+    assert q.shape == (9,) and not (q < -1e30).any()
+    assert np.isnan(q[[1, 8]]).all()
+    kept = [0, 2, 3, 4, 5, 6, 7]
+    np.testing.assert_array_equal(q[kept], values[0, kept].double().numpy())
+    for entity in ("/train/q/mean_q", "/train/loss/dqn_loss", "/train/custom"):
+        assert math.isnan(column(rows, entity, "Scalars:scalars")[0][0])
+    assert column(rows, "/train/optim/lr", "Scalars:scalars") == [[1e-4]]
+
+
+# the plot groups of the default layout, written out here rather than read off the module
+PLOT_GROUPS = ["train/loss", "train/accuracy", "train/schedule", "train/optim", "train/count", "train/q", "train/other",
+               "eval/correct", "eval/iou", "eval/steps", "eval/error", "eval/count", "eval/speed", "eval/time",
+               "eval/progress", "eval/precision", "eval/other"]
+
+
+def _views(container):
+    for item in container.contents:
+        if isinstance(item, rrb.View):
+            yield item
+        else:
+            yield from _views(item)
+
+
+def test_each_scalar_group_lands_under_its_own_entity_path(tmp_path):
+    with RerunLogger("run", tmp_path) as logger:
+        logger.log_update(3, dqn_loss=0.5, margin_loss=0.2, classification_loss=0.7, cls_accuracy=0.9, expert_agreement=0.6,
+                          temperature=1.5, epsilon=0.1, guided_probability=0.3, lr=1e-4, replay_fill=512, updates=40,
+                          mean_q=2.5, grad_norm=3.0)
+        logger.log_eval({"correct_pct": 86.5, "avg_iou": 0.7, "avg_steps": 12.0, "rmse_rho": 0.1, "std_beta": 0.05,
+                         "images": 30.0, "detections": 28.0, "detections_per_s": 50.0, "eval_seconds": 2.0,
+                         "train_steps": 1000, "ap50": 0.8, "novel": 1.0, "eval/correct/top1": 0.5}, step=3)
+    rows = read_rrd(logger.path)
+    expected = {
+        "/train/loss/dqn_loss": (0.5, "DQN loss"), "/train/loss/margin_loss": (0.2, "margin loss"),
+        "/train/loss/classification_loss": (0.7, "classification loss"),
+        "/train/accuracy/cls_accuracy": (0.9, "classifier accuracy"), "/train/accuracy/expert_agreement": (0.6, "expert agreement"),
+        "/train/schedule/temperature": (1.5, "temperature"), "/train/schedule/epsilon": (0.1, "epsilon"),
+        "/train/schedule/guided_probability": (0.3, "guided-exploration probability"),
+        "/train/optim/lr": (1e-4, "learning rate"), "/train/count/replay_fill": (512, "replay fill"),
+        "/train/count/updates": (40, "updates"), "/train/q/mean_q": (2.5, "mean Q"), "/train/other/grad_norm": (3.0, "grad_norm"),
+        "/eval/correct/correct_pct": (86.5, "correct %"), "/eval/iou/avg_iou": (0.7, "mean IoU"),
+        "/eval/steps/avg_steps": (12.0, "steps per image"), "/eval/error/rmse_rho": (0.1, "RMSE ρ (m)"),
+        "/eval/error/std_beta": (0.05, "std β (rad)"), "/eval/count/images": (30, "images"),
+        "/eval/count/detections": (28, "detections"), "/eval/speed/detections_per_s": (50, "images per second"),
+        "/eval/time/eval_seconds": (2, "evaluation (s)"), "/eval/progress/train_steps": (1000, "training steps"),
+        "/eval/precision/ap50": (0.8, "AP50"), "/eval/other/novel": (1.0, "novel"), "/eval/correct/top1": (0.5, "top1"),
+    }
+    scalars = {entity: column(rows, entity, "Scalars:scalars") for entity in rows}
+    assert {entity for entity, values in scalars.items() if values} == set(expected)
+    for entity, (value, legend) in expected.items():
+        assert scalars[entity] == [[pytest.approx(value)]]
+        assert timeline(rows, entity, "Scalars:scalars", "step") == [3]
+        assert column(rows, entity, "SeriesLines:names") == [[legend]]
+        # exactly one plot of the default layout shows it, the one of its group
+        origins = [str(v.origin).strip("/") for v in _views(default_blueprint().root_container) if isinstance(v, rrb.TimeSeriesView)]
+        showing = [o for o in origins if entity.strip("/") == o or entity.strip("/").startswith(o + "/")]
+        assert showing == ["/".join(entity.strip("/").split("/")[:2])]
+
+
+def test_the_blueprints_give_each_plot_group_one_view_and_frame_the_room():
+    views = list(_views(default_blueprint(2).root_container))
+    plots = [str(v.origin).strip("/") for v in views if isinstance(v, rrb.TimeSeriesView)]
+    assert sorted(p for p in plots if p.split("/")[0] in ("train", "eval")) == sorted(PLOT_GROUPS)  # one view each, no mixed plot
+    assert {"agent/env_2/iou", "agent/env_2/reward", "agent/env_2/q_values"} <= set(plots)  # IoU (0-1) apart from the reward
+    for blueprint in (default_blueprint(2, room_radius=3.0), detection_blueprint(room_radius=3.0)):
+        (room,) = [v for v in _views(blueprint.root_container) if isinstance(v, rrb.Spatial3DView)]
+        eye = room.properties["EyeControls3D"]
+        position, target = (np.array(x.as_arrow_array().to_pylist()[0]) for x in (eye.position, eye.look_target))
+        # the eye looks down at the room's centre from above it, a few room radii away (not from the origin)
+        assert np.abs(target[:2]).max() < 1e-9 and 0 <= target[2] <= 2
+        assert position[2] > target[2] and 3.0 < np.linalg.norm(position - target) < 4 * 3.0
+        assert room.properties["LineGrid3D"].visible.as_arrow_array().to_pylist() == [False]  # the logged floor grid only
+
+
+def test_a_target_on_a_person_is_drawn_apart_from_it_with_labels_apart(tmp_path, camera):
+    person = GT_BOXES[0, 0]  # person 0 of env 0: rho 1.5, beta 0.8, z 0, w 0.6, h 1.7
+    td = make_transition(0)
+    td["box"][0] = person  # agent, target and ground truth coincide
+    td["target_box"][0] = person
+    with RerunLogger("run", tmp_path, box_thickness=0.02) as logger:
+        logger.log_transition(td, camera, smooth_images(N), GT_BOXES, GT_VALID, step=0)
+    rows = read_rrd(logger.path)
+
+    def one(entity, component):
+        return column(rows, entity, component)[0]
+
+    # image: the same outline, the target a wider band of another colour, drawn under the ground truth
+    np.testing.assert_allclose(one("/image/env_0/target", "LineStrips2D:strips")[0], one("/image/env_0/ground_truth", "LineStrips2D:strips")[0])
+    gt_radius, target_radius = (one(f"/image/env_0/{n}", "LineStrips2D:radii")[0] for n in ("ground_truth", "target"))
+    assert gt_radius < 0 and target_radius < 0 and -target_radius >= 3 * -gt_radius  # UI points: wider on screen at any zoom
+    assert one("/image/env_0/target", "LineStrips2D:draw_order") < one("/image/env_0/ground_truth", "LineStrips2D:draw_order")
+    assert one("/image/env_0/target", "LineStrips2D:colors") != one("/image/env_0/ground_truth", "LineStrips2D:colors")
+    # 3D: the target box encloses the person 5 cm out on every side, same centre and rotation, another colour
+    rho, beta, z, w, h = person.tolist()
+    x, y, tx, ty = rho * math.cos(beta), rho * math.sin(beta), -math.sin(beta), math.cos(beta)
+    for name, half in (("ground_truth", [0.01, 0.3, 0.85]), ("target", [0.06, 0.35, 0.9])):
+        np.testing.assert_allclose(one(f"/world/env_0/{name}", "Boxes3D:centers")[0], [x, y, z + h / 2], atol=1e-6)
+        np.testing.assert_allclose(one(f"/world/env_0/{name}", "Boxes3D:half_sizes")[0], half, atol=1e-6)
+        assert one(f"/world/env_0/{name}", "Boxes3D:rotation_axis_angles")[0]["angle"] == pytest.approx(beta, abs=1e-6)
+    assert one("/world/env_0/target", "Boxes3D:colors") != one("/world/env_0/ground_truth", "Boxes3D:colors")
+
+    # labels: the person's at its feet, the target's at its head, the agent's at the middle of its beta+ side
+    feet, head, side = (x, y, z), (x, y, z + h), (x + w / 2 * tx, y + w / 2 * ty, z + h / 2)
+    pins = {}
+    for name, point in (("ground_truth", feet), ("target", head), ("agent", side)):
+        pins[name] = np.array(one(f"/image/env_0/{name}", "Points2D:positions")[0])
+        np.testing.assert_allclose(pins[name], np.array(hand_pixel(*point)) + 0.5, atol=1e-3)
+    assert one("/image/env_0/target", "Points2D:labels") == ["target"]
+    tall = np.linalg.norm(pins["target"] - pins["ground_truth"])  # the person's height in the image
+    assert tall > 10
+    for a, b in (("ground_truth", "agent"), ("target", "agent")):  # the side's middle: half a height from each end
+        assert np.linalg.norm(pins[a] - pins[b]) > 0.3 * tall
+    # in 3D at the same anchors, the target's on the enlarged box (5 cm higher)
+    for name, point in (("ground_truth", feet), ("target", (x, y, z + h + 0.05)), ("agent", side)):
+        np.testing.assert_allclose(one(f"/world/env_0/{name}", "Points3D:positions")[0], point, atol=1e-6)
+    assert one("/world/env_0/ground_truth", "Points3D:labels") == ["person 0", "person 1"]
+
+
+def test_detections_and_their_ground_truth_are_labelled_apart(tmp_path, camera):
+    box = GT_BOXES[0, :1]
+    with RerunLogger("detect", tmp_path, floor_half_extent=3.0) as logger:
+        logger.log_detections(0, smooth_images(1)[0], camera, box, [0.9], name="frame.png", gt_boxes=box)
+    rows = read_rrd(logger.path)
+    rho, beta, z, w, h = box[0].tolist()
+    x, y = rho * math.cos(beta), rho * math.sin(beta)
+    np.testing.assert_allclose(column(rows, "/world/detect/detections", "Points3D:positions")[0], [[x, y, z + h]], atol=1e-6)
+    np.testing.assert_allclose(column(rows, "/world/detect/ground_truth", "Points3D:positions")[0], [[x, y, z]], atol=1e-6)
+    assert column(rows, "/world/detect/detections", "Points3D:labels") == [["person 0 (0.90)"]]
+    assert column(rows, "/world/detect/positions", "Points3D:labels") == []  # the box carries the label
+    assert timeline(rows, "/world/camera/viewpoint", "Points3D:positions", "frame") == [0]  # shown on the frame timeline
+    floors = column(rows, "/world/floor", "LineStrips3D:strips")  # a fixed extent: one grid, lines at -3..3 m
+    assert len(floors) == 1 and len(floors[0]) == 2 * 7 and np.abs(np.array(floors[0])).max() == 3.0
 
 
 def test_exception_inside_with_leaves_a_readable_file(tmp_path, camera):
@@ -322,7 +475,7 @@ def test_file_survives_the_end_of_the_process(tmp_path, ending):
     assert result.returncode == 3, result.stderr.decode()
     path = tmp_path / "run" / "recording.rrd"
     rows = read_rrd(path)
-    np.testing.assert_allclose([v[0] for v in column(rows, "/train/dqn_loss", "Scalars:scalars")], range(7))
+    np.testing.assert_allclose([v[0] for v in column(rows, "/train/loss/dqn_loss", "Scalars:scalars")], range(7))
     if ending == "exit without close":
         RrdReader(path).store()  # the footer is there
 

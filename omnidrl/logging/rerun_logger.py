@@ -11,29 +11,40 @@ border with Rerun, and nowhere else:
   ``(ρ cos β, ρ sin β, z + h/2)``, half sizes ``(thickness/2, w/2, h/2)`` along its local axes
   (normal, tangent, world Z), rotated by β about world Z (:func:`boxes3d_arrays`).
 
-Entity layout (``env_i`` is the environment slot ``i`` of the batch)::
+Entity layout (``env_i`` is the environment slot ``i`` of the batch; colours in :data:`BOX_LOOKS`)::
 
     world                         view coordinates (right handed, Z up), static
-    world/floor                   floor grid, static
-    world/camera/viewpoint        the single effective viewpoint (camera.center)
-    world/camera/mirror_axis      the mirror axis, from the viewpoint to the floor
-    world/env_i/ground_truth      all people of the image (Boxes3D), once per episode
-    world/env_i/target            the person the agent is matched to (Boxes3D), per step
-    world/env_i/agent             the agent's box (Boxes3D), per step
-    world/env_i/path              the agent's box centres over the episode (LineStrips3D)
+    world/floor                   floor grid, 1 m grey cells, static; grows to a metre beyond the scene
+    world/camera/viewpoint        the single effective viewpoint (camera.center), slate-blue point
+    world/camera/mirror_axis      the mirror axis, an arrow from the viewpoint to the floor
+    world/env_i/ground_truth      all people of the image (Boxes3D, green, thin), once per episode
+    world/env_i/target            the person the agent is matched to (Boxes3D, yellow, thick, 5 cm
+                                  outside the person so both show), per step
+    world/env_i/agent             the agent's box (Boxes3D, red), per step
+    world/env_i/path              the agent's box centres over the episode (LineStrips3D, orange)
     image/env_i/image             the omnidirectional image (JPEG), once per episode
-    image/env_i/ground_truth      outlines of all people (LineStrips2D), once per episode
-    image/env_i/target            outline of the target (LineStrips2D), per step
-    image/env_i/agent             outline of the agent's box (LineStrips2D), per step
-    image/env_i/crop_bounds       the crop rectangle (Boxes2D), per step
+    image/env_i/ground_truth      outlines of all people (LineStrips2D, thin green), once per episode
+    image/env_i/target            outline of the target (LineStrips2D, a wide yellow band drawn under
+                                  the ground truth), per step
+    image/env_i/agent             outline of the agent's box (LineStrips2D, red, on top), per step
+    image/env_i/crop_bounds       the crop rectangle (Boxes2D, blue), per step
     crop/env_i                    the crop the network sees (JPEG), per step
     agent/env_i/action            the action taken (TextLog), per step
     agent/env_i/episode           which image each episode searches (TextLog)
-    agent/env_i/q_values          the Q-values, one series per action (Scalars), per step
+    agent/env_i/q_values          the Q-values, one series per action (Scalars; a forbidden action's
+                                  value is NaN, a gap), per step
     agent/env_i/reward, /iou      reward and IoU (Scalars), per step
-    train/...                     per update: losses, mean Q, temperature, lr, replay fill
-    eval/...                      per evaluation: every metric
+    train/<group>/<name>          per update, one plot per group (TRAIN_SERIES, TRAIN_PLOTS):
+                                  loss, accuracy, schedule, optim (learning rate), count, q, other
+    eval/<group>/<name>           per evaluation (EVAL_SERIES, EVAL_PLOTS): correct, iou, steps,
+                                  error, count, speed, time, progress, precision, other
+    image/detect/..., world/detect/..., agent/detect/frame, detect/detections   log_detections
     video/<name>, hparams, histograms/<name>   TorchRL's logger interface
+
+Each box entity also holds its labels, on points at an anchor of each box (a ``Points2D`` or
+``Points3D`` in the same entity): a person's at its feet, the target's at its head, the agent's
+at the middle of its β⁺ side, so that the labels of coinciding boxes do not pile up. The path
+is labelled at its start and the mirror axis at its foot.
 
 Timelines: ``step`` (the global step given by the caller), ``episode`` (per environment slot)
 and ``wall_time`` (seconds since the logger was created), besides Rerun's own ``log_time``.
@@ -63,16 +74,27 @@ from torch import Tensor
 from torchrl.record.loggers import Logger
 
 from ..camera import CameraModel, UnifiedCamera
-from ..geometry import box_outline, check_boxes
+from ..geometry import box_corners, box_outline, check_boxes
 
 __all__ = [
+    "BOX_LOOKS",
     "DEFAULT_ACTION_NAMES",
+    "EVAL_PLOTS",
+    "EVAL_SERIES",
     "PIXEL_OFFSET",
+    "PLOT_LIMIT",
+    "ROOM_RADIUS",
+    "TRAIN_PLOTS",
+    "TRAIN_SERIES",
+    "BoxLook",
+    "PlotGroup",
     "RerunLogger",
     "boxes3d",
     "boxes3d_arrays",
     "default_blueprint",
     "detection_blueprint",
+    "inflate_boxes",
+    "label_anchors",
     "outline_strips",
 ]
 
@@ -82,13 +104,130 @@ DEFAULT_ACTION_NAMES = ("rho+", "rho-", "beta+", "beta-", "w+", "w-", "h+", "h-"
 #: Added to project pixels to get Rerun image coordinates (pixel centres at half integers there).
 PIXEL_OFFSET = 0.5
 
+#: A plotted value that is not finite or whose magnitude exceeds this is logged as NaN, which
+#: Rerun's plots draw as a gap: TorchRL's ``QValueActor`` gives an action forbidden by the
+#: environment's mask the lowest float (about -3.4e38), which would stretch the axis so far
+#: that every real value lies flat on it.
+PLOT_LIMIT = 1e30
+
+#: Half side in metres of the room the 3D view's default eye frames (see :func:`default_blueprint`).
+ROOM_RADIUS = 5.0
+
 GROUND_TRUTH_COLOR = (40, 200, 80)
 TARGET_COLOR = (255, 200, 0)
 AGENT_COLOR = (235, 50, 50)
 CROP_COLOR = (40, 170, 255)
 PATH_COLOR = (255, 120, 60)
-CAMERA_COLOR = (200, 200, 255)
+CAMERA_COLOR = (100, 100, 220)
 FLOOR_COLOR = (120, 120, 120)
+
+
+@dataclass(frozen=True)
+class BoxLook:
+    """How one kind of box is drawn, in the image and in the 3D room.
+
+    ``line_2d`` and ``line_3d`` are line radii in UI points (the same on screen at any zoom);
+    a higher ``draw_order`` is drawn over a lower one in the image. ``inflate`` (metres) grows
+    the 3D box on every side, so that it encloses a box it coincides with instead of hiding
+    behind it. ``label_at`` is where the label goes: ``"bottom"``, ``"top"`` or ``"side"``
+    (the middle of the bottom edge, of the top edge, of the β⁺ edge), so that the labels of
+    coinciding boxes do not pile on each other.
+    """
+
+    color: tuple[int, int, int]
+    line_2d: float
+    line_3d: float
+    draw_order: float
+    label_at: str
+    inflate: float = 0.0
+
+
+#: The looks of the logged boxes. The target is a wide yellow band under the thin green ground
+#: truth in the image, and a thicker yellow box 5 cm outside it in 3D, so that both show when
+#: the target is (as it usually is) one of the people.
+BOX_LOOKS = {
+    "ground_truth": BoxLook(GROUND_TRUTH_COLOR, 1.0, 1.0, 30.0, "bottom"),
+    "target": BoxLook(TARGET_COLOR, 4.0, 2.5, 20.0, "top", inflate=0.05),
+    "agent": BoxLook(AGENT_COLOR, 1.5, 1.5, 40.0, "side"),
+    "detections": BoxLook(AGENT_COLOR, 1.5, 1.5, 40.0, "top"),
+}
+
+#: Scalars of :meth:`RerunLogger.log_update`: name → (plot group under ``train/``, legend name).
+TRAIN_SERIES = {
+    "dqn_loss": ("loss", "DQN loss"),
+    "margin_loss": ("loss", "margin loss"),
+    "classification_loss": ("loss", "classification loss"),
+    "cls_accuracy": ("accuracy", "classifier accuracy"),
+    "expert_agreement": ("accuracy", "expert agreement"),
+    "temperature": ("schedule", "temperature"),
+    "epsilon": ("schedule", "epsilon"),
+    "guided_probability": ("schedule", "guided-exploration probability"),
+    "lr": ("optim", "learning rate"),
+    "replay_fill": ("count", "replay fill"),
+    "updates": ("count", "updates"),
+    "mean_q": ("q", "mean Q"),
+}
+
+#: Metrics of :meth:`RerunLogger.log_eval` (those of :mod:`omnidrl.evaluation`): name → (plot group
+#: under ``eval/``, legend name).
+EVAL_SERIES = {
+    "correct_pct": ("correct", "correct %"),
+    "avg_iou": ("iou", "mean IoU"),
+    "precision": ("precision", "precision"),
+    "recall": ("precision", "recall"),
+    "ap50": ("precision", "AP50"),
+    "avg_steps": ("steps", "steps per image"),
+    "net_evals_per_image": ("steps", "network evaluations per image"),
+    "rmse_rho": ("error", "RMSE ρ (m)"),
+    "std_rho": ("error", "std ρ (m)"),
+    "rmse_beta": ("error", "RMSE β (rad)"),
+    "std_beta": ("error", "std β (rad)"),
+    "images": ("count", "images"),
+    "people": ("count", "people"),
+    "detections": ("count", "detections"),
+    "true_positives": ("count", "true positives"),
+    "detections_per_s": ("speed", "images per second"),
+    "eval_seconds": ("time", "evaluation (s)"),
+    "train_seconds": ("time", "training (s)"),
+    "wall_seconds": ("time", "wall clock (s)"),
+    "train_steps": ("progress", "training steps"),
+    "updates": ("progress", "updates"),
+}
+
+
+@dataclass(frozen=True)
+class PlotGroup:
+    """One plot of the default layout: the entity group it shows, its title and its y range."""
+
+    path: str
+    title: str
+    y_range: tuple[float, float] | None = None
+
+
+#: The plots of ``train/`` (one view each, in this order); names outside :data:`TRAIN_SERIES` go to ``train/other``.
+TRAIN_PLOTS = (
+    PlotGroup("train/loss", "losses"),
+    PlotGroup("train/accuracy", "accuracy and agreement", (0.0, 1.0)),
+    PlotGroup("train/schedule", "exploration schedules"),
+    PlotGroup("train/optim", "learning rate"),
+    PlotGroup("train/count", "replay fill and updates"),
+    PlotGroup("train/q", "mean Q"),
+    PlotGroup("train/other", "other training scalars"),
+)
+
+#: The plots of ``eval/``; names outside :data:`EVAL_SERIES` go to ``eval/other``.
+EVAL_PLOTS = (
+    PlotGroup("eval/correct", "correct %", (0.0, 100.0)),
+    PlotGroup("eval/iou", "mean IoU", (0.0, 1.0)),
+    PlotGroup("eval/steps", "steps per image"),
+    PlotGroup("eval/error", "position error"),
+    PlotGroup("eval/count", "images and detections"),
+    PlotGroup("eval/speed", "speed"),
+    PlotGroup("eval/time", "time"),
+    PlotGroup("eval/progress", "training progress"),
+    PlotGroup("eval/precision", "precision, recall, AP50", (0.0, 1.0)),
+    PlotGroup("eval/other", "other metrics"),
+)
 
 _URL_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
 
@@ -120,8 +259,13 @@ def boxes3d(
     *,
     color: Sequence[int] | None = None,
     labels: Sequence[str] | None = None,
+    line_radius: float | None = None,
 ) -> rr.Boxes3D:
-    """A Rerun ``Boxes3D`` of boxes ``(..., 5)``, flattened to one batch (see :func:`boxes3d_arrays`)."""
+    """A Rerun ``Boxes3D`` of boxes ``(..., 5)``, flattened to one batch (see :func:`boxes3d_arrays`).
+
+    ``line_radius``: the radius of the box's edges in metres, or in UI points when negative
+    (``rr.components.Radius.ui_points``); ``None`` leaves Rerun's default.
+    """
     centres, half_sizes, angles = boxes3d_arrays(box.reshape(-1, 5), thickness)
     return rr.Boxes3D(
         centers=centres,
@@ -129,6 +273,7 @@ def boxes3d(
         rotation_axis_angles=[rr.RotationAxisAngle(axis=(0.0, 0.0, 1.0), radians=float(a)) for a in angles],
         colors=color,
         labels=labels,
+        radii=line_radius,
     )
 
 
@@ -151,48 +296,110 @@ def outline_strips(camera: UnifiedCamera, box: Tensor, samples_per_edge: int = 1
     return strips
 
 
-def default_blueprint(env_index: int = 0) -> rrb.Blueprint:
-    """The default layout: image with outlines and crop, the 3D room, plots, for slot ``env_index``."""
+#: Corner pairs of :func:`omnidrl.geometry.box_corners` (x1, x2 bottom, x3, x4 top; x2, x4 on
+#: the β⁺ side) whose middle holds a label.
+_LABEL_EDGES = {"bottom": (0, 1), "top": (2, 3), "side": (1, 3)}
+
+
+def label_anchors(box: Tensor, where: str) -> Tensor:
+    """Where the labels of boxes go: the middle of an edge (see :class:`BoxLook`).
+
+    World boxes ``(B, 5)`` give world points ``(B, 3)``; pixel rectangles ``(B, 4)``
+    ``(x, y, w, h)`` (centre and size, v pointing down) give pixels ``(B, 2)``.
+
+    >>> label_anchors(torch.tensor([[2.0, 0.0, 0.0, 0.5, 1.5]]), "top").tolist()
+    [[2.0, 0.0, 1.5]]
+    >>> label_anchors(torch.tensor([[10.0, 20.0, 4.0, 8.0]]), "side").tolist()
+    [[12.0, 20.0]]
+    """
+    if where not in _LABEL_EDGES:
+        raise ValueError(f"where must be one of {tuple(_LABEL_EDGES)}, got {where!r}")
+    if box.shape[-1] == 4:
+        x, y, w, h = box.unbind(-1)
+        offset = {"bottom": (0, h / 2), "top": (0, -h / 2), "side": (w / 2, 0)}[where]
+        return torch.stack((x + offset[0], y + offset[1]), dim=-1)
+    i, j = _LABEL_EDGES[where]
+    corners = box_corners(box)
+    return (corners[..., i, :] + corners[..., j, :]) / 2
+
+
+def inflate_boxes(box: Tensor, margin: float) -> Tensor:
+    """Boxes ``(..., 5)`` grown by ``margin`` metres on every side (bottom lowered, w and h + 2 margin).
+
+    >>> inflate_boxes(torch.tensor([2.0, 0.5, 0.0, 0.5, 1.5], dtype=torch.float64), 0.25).tolist()
+    [2.0, 0.5, -0.25, 1.0, 2.0]
+    """
+    return box + box.new_tensor([0.0, 0.0, -margin, 2 * margin, 2 * margin])
+
+
+def _plot_views(groups: Sequence[PlotGroup]) -> list[rrb.TimeSeriesView]:
+    return [
+        rrb.TimeSeriesView(origin=g.path, name=g.title, axis_y=None if g.y_range is None else rrb.ScalarAxis(range=g.y_range))
+        for g in groups
+    ]
+
+
+def _room_view(room_radius: float) -> rrb.Spatial3DView:
+    """The 3D room, seen from above and behind a corner, without Rerun's endless grid (the floor grid is logged)."""
+    r = float(room_radius)
+    if not math.isfinite(r) or r <= 0:
+        raise ValueError(f"room_radius must be a positive number of metres, got {room_radius!r}")
+    # 2.2 r away at 42° elevation: a point r from the centre stays within about 25° of the line of sight
+    eye = rrb.EyeControls3D(position=(-1.0 * r, -1.3 * r, 1.5 * r), look_target=(0.0, 0.0, 0.5), eye_up=(0.0, 0.0, 1.0))
+    return rrb.Spatial3DView(origin="world", name="room (metres)", line_grid=rrb.LineGrid3D(visible=False), eye_controls=eye)
+
+
+def default_blueprint(env_index: int = 0, room_radius: float = ROOM_RADIUS) -> rrb.Blueprint:
+    """The default layout for slot ``env_index``: the image with its outlines and the crop, the
+    3D room (its eye framing ``room_radius`` metres around the camera), the agent's plots and
+    actions, then one plot per group of :data:`TRAIN_PLOTS` and :data:`EVAL_PLOTS`."""
     env = f"env_{int(env_index)}"
+    train = _plot_views(TRAIN_PLOTS)
+    evaluation = _plot_views(EVAL_PLOTS)
     return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Vertical(
-                rrb.Spatial2DView(origin=f"image/{env}", name="omnidirectional image"),
-                rrb.Spatial2DView(origin=f"crop/{env}", name="crop (network input)"),
-                row_shares=[3, 2],
-            ),
-            rrb.Spatial3DView(origin="world", name="room"),
-            rrb.Vertical(
-                rrb.TimeSeriesView(
-                    origin="/", contents=[f"/agent/{env}/iou", f"/agent/{env}/reward"], name="IoU and reward"
+        rrb.Vertical(
+            rrb.Horizontal(
+                rrb.Vertical(
+                    rrb.Spatial2DView(origin=f"image/{env}", name="omnidirectional image"),
+                    rrb.Spatial2DView(origin=f"crop/{env}", name="crop (network input)"),
+                    row_shares=[2, 1],
                 ),
-                rrb.TimeSeriesView(origin=f"agent/{env}/q_values", name="Q-values"),
-                rrb.Tabs(
-                    rrb.TimeSeriesView(origin="train", name="training"),
-                    rrb.TimeSeriesView(origin="eval", name="evaluation"),
+                _room_view(room_radius),
+                rrb.Vertical(
+                    rrb.TimeSeriesView(origin=f"agent/{env}/iou", name="IoU", axis_y=rrb.ScalarAxis(range=(0.0, 1.0))),
+                    rrb.TimeSeriesView(origin=f"agent/{env}/reward", name="reward"),
+                    rrb.TimeSeriesView(origin=f"agent/{env}/q_values", name="Q-values (forbidden actions: gaps)"),
+                    rrb.TextLogView(origin=f"agent/{env}", name="actions"),
+                    row_shares=[1.5, 1.5, 2.5, 1.5],
                 ),
-                rrb.TextLogView(origin=f"agent/{env}", name="actions"),
+                column_shares=[2, 2, 1.6],
             ),
-            column_shares=[2, 2, 1.5],
+            rrb.Horizontal(
+                rrb.Grid(*train[:-2], rrb.Tabs(*train[-2:]), grid_columns=3, name="training"),
+                rrb.Vertical(
+                    rrb.Horizontal(*evaluation[:3]), rrb.Horizontal(evaluation[3], rrb.Tabs(*evaluation[4:])), name="evaluation"
+                ),
+            ),
+            row_shares=[3, 2],
         ),
-        rrb.TimePanel(timeline="step"),
+        rrb.TimePanel(timeline="step", state="collapsed"),
         collapse_panels=True,
     )
 
 
-def detection_blueprint() -> rrb.Blueprint:
+def detection_blueprint(room_radius: float = ROOM_RADIUS) -> rrb.Blueprint:
     """The layout of ``recipes/detect.py``: each frame with its outlines, and the room in 3D."""
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Spatial2DView(origin="image/detect", name="frame"),
-            rrb.Spatial3DView(origin="world", name="room"),
+            _room_view(room_radius),
             rrb.Vertical(
                 rrb.TimeSeriesView(origin="detect", name="detections per frame"),
                 rrb.TextLogView(origin="agent/detect", name="frames"),
             ),
             column_shares=[2, 2, 1],
         ),
-        rrb.TimePanel(timeline="frame"),
+        rrb.TimePanel(timeline="frame", state="collapsed"),
         collapse_panels=True,
     )
 
@@ -216,6 +423,28 @@ def _to_float(value: Any, name: str) -> float:
         return float(value)
     except (TypeError, ValueError):
         raise TypeError(f"{name}: expected a number, got {type(value).__name__}") from None
+
+
+def _plottable(values: np.ndarray) -> np.ndarray:
+    """float64 ``values`` with those a plot cannot show (see :data:`PLOT_LIMIT`) set to NaN, a gap."""
+    values = np.array(values, dtype=np.float64)
+    values[~(np.abs(values) <= PLOT_LIMIT)] = np.nan  # NaN compares false: it stays NaN
+    return values
+
+
+def _series_path(prefix: str, name: Any, table: Mapping[str, tuple[str, str]]) -> tuple[str, str]:
+    """Entity path and legend name of a ``train/`` or ``eval/`` scalar.
+
+    A name of ``table`` goes to its group, any other plain name to ``<prefix>/other``; a name
+    with a ``/`` (after an optional ``<prefix>/``) already names its group and is kept.
+    """
+    text = str(name)
+    if text.startswith(f"{prefix}/"):
+        text = text[len(prefix) + 1 :]
+    if "/" in text.strip("/"):
+        return _entity_path(f"{prefix}/{text}"), text.rstrip("/").rsplit("/", 1)[-1]
+    group, legend = table.get(text, ("other", text))
+    return _entity_path(f"{prefix}/{group}/{text}"), legend
 
 
 def _to_step(step: Any) -> int | None:
@@ -294,12 +523,18 @@ class RerunLogger(Logger):
         jpeg_quality: JPEG quality (1-100) of the logged images and crops.
         outline_samples: points per edge of the distorted outlines.
         box_thickness: thickness in metres of the boxes in the 3D view.
-        floor_half_extent: half side in metres of the floor grid (1 m cells).
+        floor_half_extent: half side in metres of the floor grid (1 m cells); ``None``: the
+            grid grows with the scene, to a whole metre beyond every box logged so far and the
+            camera. A number also sets the distance the 3D view's default eye frames
+            (otherwise :data:`ROOM_RADIUS`).
         action_names: names of the actions, in the order of the one-hot ``"action"``.
         flush_every_s: at a log call, flush the stream (blocking) when this many seconds
             have passed since the last flush (``None``: only on flush/close/exit).
         blueprint: the viewer layout; ``None`` gives :func:`default_blueprint` of the first
             logged slot.
+
+    Plotted values that are not finite or beyond :data:`PLOT_LIMIT` in magnitude (a masked
+    action's Q-value) are logged as NaN, which Rerun draws as a gap.
         application_id: Rerun application id (groups recordings in the viewer).
         file_name: name of the ``.rrd`` file in the run folder.
 
@@ -325,7 +560,7 @@ class RerunLogger(Logger):
         jpeg_quality: int = 75,
         outline_samples: int = 16,
         box_thickness: float = 0.02,
-        floor_half_extent: float = 5.0,
+        floor_half_extent: float | None = None,
         action_names: Sequence[str] = DEFAULT_ACTION_NAMES,
         flush_every_s: float | None = 5.0,
         blueprint: rrb.Blueprint | None = None,
@@ -348,7 +583,7 @@ class RerunLogger(Logger):
         if int(outline_samples) != outline_samples or outline_samples < 2:
             raise ValueError(f"outline_samples must be an integer >= 2, got {outline_samples!r}")
         for name, value in (("box_thickness", box_thickness), ("floor_half_extent", floor_half_extent)):
-            if not math.isfinite(value) or value <= 0:
+            if value is not None and (not math.isfinite(value) or value <= 0):
                 raise ValueError(f"{name} must be a positive number of metres, got {value!r}")
         if isinstance(action_names, str) or not all(isinstance(a, str) for a in action_names) or not action_names:
             raise ValueError(f"action_names must be a non-empty sequence of strings, got {action_names!r}")
@@ -365,13 +600,14 @@ class RerunLogger(Logger):
         self.jpeg_quality = int(jpeg_quality)
         self.outline_samples = int(outline_samples)
         self.box_thickness = float(box_thickness)
-        self.floor_half_extent = float(floor_half_extent)
+        self.floor_half_extent = None if floor_half_extent is None else float(floor_half_extent)
         self.action_names = tuple(action_names)
         self.flush_every_s = flush_every_s
         self.application_id = application_id
         self.file_name = file_name
         first_env = self.env_indices[0] if self.env_indices else 0
-        self.blueprint = default_blueprint(first_env) if blueprint is None else blueprint
+        room = ROOM_RADIUS if self.floor_half_extent is None else self.floor_half_extent
+        self.blueprint = default_blueprint(first_env, room) if blueprint is None else blueprint
 
         self._t0 = time.monotonic()
         self._last_flush = self._t0
@@ -382,6 +618,7 @@ class RerunLogger(Logger):
         self._camera_source: UnifiedCamera | None = None
         self._camera: UnifiedCamera | None = None
         self._camera_logged = False
+        self._floor_logged = 0.0  # half side of the floor grid logged so far (0: none yet)
         super().__init__(exp_name=exp_name, log_dir=str(log_dir))
         self._atexit_hook = functools.partial(_close_at_exit, weakref.ref(self))
         atexit.register(self._atexit_hook)
@@ -404,7 +641,9 @@ class RerunLogger(Logger):
         sinks.extend(rr.GrpcSink(url) for url in urls)
         rec.set_sinks(*sinks, default_blueprint=self.blueprint)
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        rec.log("world/floor", self._floor_grid(), static=True)
+        if self.floor_half_extent is not None:
+            self._floor_logged = self.floor_half_extent
+            rec.log("world/floor", self._floor_grid(self.floor_half_extent), static=True)
         return rec
 
     def log_scalar(self, name: str, value: float, step: int | None = None) -> None:
@@ -412,11 +651,14 @@ class RerunLogger(Logger):
 
         Without ``step`` the scalar goes to the last step set on this recording.
         """
+        self._log_series(_entity_path(name), name.rstrip("/").rsplit("/", 1)[-1], value, step, name)
+
+    def _log_series(self, path: str, legend: str, value: Any, step: Any, name: str) -> None:
+        """One scalar at entity ``path`` (series ``legend``); a value a plot cannot show becomes a gap."""
         self._check_open()
-        path = _entity_path(name)
-        number = _to_float(value, name)
+        number = _plottable([_to_float(value, name)])
         self._set_time(_to_step(step))
-        self._name_series(path, [name.rstrip("/").rsplit("/", 1)[-1]])
+        self._name_series(path, [legend])
         self.experiment.log(path, rr.Scalars(number))
         self._maybe_flush()
 
@@ -516,32 +758,58 @@ class RerunLogger(Logger):
         temperature: Any = None,
         lr: Any = None,
         replay_fill: Any = None,
+        updates: Any = None,
+        margin_loss: Any = None,
+        expert_agreement: Any = None,
+        cls_accuracy: Any = None,
+        epsilon: Any = None,
+        guided_probability: Any = None,
         **extra: Any,
     ) -> None:
-        """Log the scalars of one optimisation update as ``train/<name>`` (``None`` values are skipped).
+        """Log the scalars of one optimisation update (``None`` values are skipped).
 
-        ``replay_fill`` is the replay buffer's fill (a count or a fraction, as the caller
-        prefers); ``extra`` adds any other ``train/<key>`` scalar.
+        Each goes to ``train/<group>/<name>``, its group and legend name given by
+        :data:`TRAIN_SERIES`: ``loss`` (DQN, margin and classification losses), ``accuracy``
+        (classifier accuracy, expert agreement), ``schedule`` (temperature, epsilon,
+        guided-exploration probability), ``optim`` (learning rate), ``count`` (replay fill,
+        updates) and ``q`` (mean Q), so that each group, whose values share a scale, gets its
+        own plot. ``replay_fill`` is the replay buffer's fill (a count or a fraction, as the
+        caller prefers); ``extra`` adds any other scalar, under ``train/other/<key>``.
         """
         values = dict(
             dqn_loss=dqn_loss,
+            margin_loss=margin_loss,
             classification_loss=classification_loss,
-            mean_q=mean_q,
+            cls_accuracy=cls_accuracy,
+            expert_agreement=expert_agreement,
             temperature=temperature,
+            epsilon=epsilon,
+            guided_probability=guided_probability,
             lr=lr,
             replay_fill=replay_fill,
+            updates=updates,
+            mean_q=mean_q,
             **extra,
         )
         for key, value in values.items():
             if value is not None:
-                self.log_scalar(f"train/{key}", value, step)
+                path, legend = _series_path("train", key, TRAIN_SERIES)
+                self._log_series(path, legend, value, step, f"train/{key}")
 
     def log_eval(self, metrics: Mapping[str, Any], step: int | None = None) -> None:
-        """Log every evaluation metric as ``eval/<name>`` (names already under ``eval/`` are kept)."""
+        """Log every evaluation metric as ``eval/<group>/<name>``.
+
+        The groups of :data:`EVAL_SERIES`: ``correct`` (correct %), ``iou`` (mean IoU),
+        ``steps`` (steps and network evaluations per image), ``error`` (position errors),
+        ``precision`` (precision, recall, AP50), ``count``, ``speed``, ``time`` and
+        ``progress``; other names go to ``eval/other/<name>``. A leading ``eval/`` is dropped
+        first, and a name that still holds a ``/`` (``"correct/top1"``) is kept as its group.
+        """
         if not isinstance(metrics, Mapping):
             raise TypeError(f"metrics must be a mapping of names to numbers, got {type(metrics).__name__}")
         for key, value in metrics.items():
-            self.log_scalar(key if str(key).startswith("eval/") else f"eval/{key}", value, step)
+            path, legend = _series_path("eval", key, EVAL_SERIES)
+            self._log_series(path, legend, value, step, str(key))
 
     # ------------------------------------------------------------------ detections (recipes/detect.py)
     def log_detections(
@@ -570,29 +838,20 @@ class RerunLogger(Logger):
         if len(scores) != boxes.shape[0]:
             raise ValueError(f"scores ({len(scores)}) must give one score per box ({boxes.shape[0]})")
         self._use_camera(camera)
-        self._log_camera()
         rec = self.experiment
         rec.set_time("frame", sequence=int(frame))
         rec.set_time("wall_time", duration=time.monotonic() - self._t0)
+        self._log_camera()  # after the time: the first frame's camera is on the frame timeline
         rec.log("image/detect/image", rr.Image(_hwc_uint8(image, "image")).compress(self.jpeg_quality))
         if name is not None:
             rec.log("agent/detect/frame", rr.TextLog(f"frame {frame}: {name}, {len(scores)} detection(s)", level="INFO"))
-        labels = [f"person {k} ({s:.2f})" for k, s in enumerate(scores)]
-        groups = [("detections", boxes, AGENT_COLOR, labels)]
+        boxes = boxes.detach().to("cpu", torch.float64)
+        self._log_boxes("detect", "detections", boxes, [f"person {k} ({s:.2f})" for k, s in enumerate(scores)])
         if gt_boxes is not None:
-            groups.append(("ground_truth", gt_boxes, GROUND_TRUTH_COLOR, [f"person {k}" for k in range(len(gt_boxes))]))
-        for what, b, color, text in groups:
-            if len(b) == 0:
-                rec.log(f"image/detect/{what}", rr.Clear(recursive=False))
-                rec.log(f"world/detect/{what}", rr.Clear(recursive=False))
-                continue
-            b = b.detach().to("cpu", torch.float64)
-            rec.log(f"image/detect/{what}", rr.LineStrips2D(outline_strips(self._camera, b, self.outline_samples), colors=color, labels=text, radii=1.0))
-            rec.log(f"world/detect/{what}", boxes3d(b, self.box_thickness, color=color, labels=text))
-        feet = np.stack((boxes[:, 0].double().cpu().numpy() * np.cos(boxes[:, 1].double().cpu().numpy()),
-                         boxes[:, 0].double().cpu().numpy() * np.sin(boxes[:, 1].double().cpu().numpy()),
-                         np.zeros(len(boxes))), -1) if len(boxes) else np.zeros((0, 3))
-        rec.log("world/detect/positions", rr.Points3D(feet, colors=AGENT_COLOR, radii=0.06, labels=labels))
+            gt_boxes = gt_boxes.detach().to("cpu", torch.float64)
+            self._log_boxes("detect", "ground_truth", gt_boxes, [f"person {k}" for k in range(len(gt_boxes))])
+        feet = label_anchors(boxes, "bottom").numpy() if len(boxes) else np.zeros((0, 3))
+        rec.log("world/detect/positions", rr.Points3D(feet, colors=AGENT_COLOR, radii=0.06))
         self.log_scalar("detect/detections", float(len(scores)), None)
         self._maybe_flush()
 
@@ -807,11 +1066,21 @@ class RerunLogger(Logger):
         except Exception as exc:  # a slow sink must not stop training
             warnings.warn(f"RerunLogger: flushing {self.path} failed: {exc}", RuntimeWarning, stacklevel=3)
 
-    def _floor_grid(self) -> rr.LineStrips3D:
-        r = self.floor_half_extent
+    @staticmethod
+    def _floor_grid(half_extent: float) -> rr.LineStrips3D:
+        r = half_extent
         ticks = np.arange(-math.floor(r), math.floor(r) + 1, dtype=np.float64)
         strips = [np.array([[t, -r, 0.0], [t, r, 0.0]]) for t in ticks] + [np.array([[-r, t, 0.0], [r, t, 0.0]]) for t in ticks]
-        return rr.LineStrips3D(strips, colors=FLOOR_COLOR, radii=0.005)
+        return rr.LineStrips3D(strips, colors=FLOOR_COLOR, radii=rr.components.Radius.ui_points(0.5))
+
+    def _grow_floor(self, points: np.ndarray) -> None:
+        """Without a fixed ``floor_half_extent``, (re)log the floor grid to reach a whole metre beyond ``points`` (..., 3)."""
+        if self.floor_half_extent is not None or points.size == 0:
+            return
+        needed = float(math.floor(np.abs(points[..., :2]).max()) + 1)
+        if needed > self._floor_logged:
+            self._floor_logged = needed
+            self.experiment.log("world/floor", self._floor_grid(needed), static=True)
 
     def _log_camera(self) -> None:
         """The viewpoint and the mirror axis (down to the floor), once per camera."""
@@ -824,26 +1093,43 @@ class RerunLogger(Logger):
         length = centre[2] / -axis[2] if axis[2] < -1e-6 and centre[2] > 0 else 1.0
         rec = self.experiment
         rec.log("world/camera/viewpoint", rr.Points3D([centre], colors=CAMERA_COLOR, radii=0.04, labels=["viewpoint"]))
-        rec.log(
+        rec.log(  # labelled at its foot: Rerun puts an arrow's label near its origin, on the viewpoint's
             "world/camera/mirror_axis",
-            rr.Arrows3D(origins=[centre], vectors=[axis * length], colors=CAMERA_COLOR, radii=0.01, labels=["mirror axis"]),
+            rr.Arrows3D(origins=[centre], vectors=[axis * length], colors=CAMERA_COLOR, radii=0.01),
+            rr.Points3D([centre + axis * length], colors=CAMERA_COLOR, radii=0.02, labels=["mirror axis"]),
         )
+        self._grow_floor(np.stack((centre, centre + axis * length)))
 
-    def _log_boxes(self, env: int, name: str, boxes: Tensor, color: Sequence[int], labels: list[str]) -> None:
-        """Boxes (B, 5) as outlines at ``image/env_<env>/<name>`` and as 3D boxes at ``world/env_<env>/<name>``."""
+    def _log_boxes(self, space: str, name: str, boxes: Tensor, labels: list[str]) -> None:
+        """Boxes (B, 5) as outlines at ``image/<space>/<name>`` and as 3D boxes at ``world/<space>/<name>``,
+        drawn as :data:`BOX_LOOKS` says, each label on a point at its anchor (a Points2D/Points3D
+        in the same entity; pixel rectangles (B, 4) are Boxes2D and have no 3D view)."""
         rec = self.experiment
+        look = BOX_LOOKS[name]
+        image_path, world_path = f"image/{space}/{name}", f"world/{space}/{name}"
         if len(boxes) == 0:
-            rec.log(f"image/env_{env}/{name}", rr.Clear(recursive=False))
-            rec.log(f"world/env_{env}/{name}", rr.Clear(recursive=False))
+            rec.log(image_path, rr.Clear(recursive=False))
+            rec.log(world_path, rr.Clear(recursive=False))
             return
+        line_2d, line_3d = rr.components.Radius.ui_points([look.line_2d, look.line_3d])
+        pin = rr.components.Radius.ui_points(look.line_2d + 1.5)
+        boxes = boxes.detach().to("cpu", torch.float64)
         if boxes.shape[-1] == 4:  # pixel rectangles (x, y, w, h) of the image-domain baseline: no 3D view
-            centres = boxes[:, :2].to(torch.float64).numpy() + PIXEL_OFFSET
-            sizes = boxes[:, 2:].to(torch.float64).numpy()
-            rec.log(f"image/env_{env}/{name}", rr.Boxes2D(centers=centres, sizes=sizes, colors=color, labels=labels))
+            centres = boxes[:, :2].numpy() + PIXEL_OFFSET
+            anchors = label_anchors(boxes, look.label_at).numpy() + PIXEL_OFFSET
+            rec.log(image_path, rr.Boxes2D(centers=centres, sizes=boxes[:, 2:].numpy(), colors=look.color, radii=line_2d,
+                                           draw_order=look.draw_order),
+                    rr.Points2D(anchors, colors=look.color, labels=labels, radii=pin, draw_order=look.draw_order))
             return
-        strips = outline_strips(self._camera, boxes, self.outline_samples)
-        rec.log(f"image/env_{env}/{name}", rr.LineStrips2D(strips, colors=color, labels=labels, radii=1.0))
-        rec.log(f"world/env_{env}/{name}", boxes3d(boxes, self.box_thickness, color=color, labels=labels))
+        anchors_2d = self._camera.project_world(label_anchors(boxes, look.label_at)).numpy() + PIXEL_OFFSET
+        rec.log(image_path, rr.LineStrips2D(outline_strips(self._camera, boxes, self.outline_samples), colors=look.color,
+                                            radii=line_2d, draw_order=look.draw_order),
+                rr.Points2D(anchors_2d, colors=look.color, labels=labels, radii=pin, draw_order=look.draw_order))
+        drawn = inflate_boxes(boxes, look.inflate)
+        anchors_3d = label_anchors(drawn, look.label_at).numpy()
+        rec.log(world_path, boxes3d(drawn, self.box_thickness + 2 * look.inflate, color=look.color, line_radius=line_3d),
+                rr.Points3D(anchors_3d, colors=look.color, labels=labels, radii=pin))
+        self._grow_floor(box_corners(drawn).numpy())
 
     def _log_episode_visuals(
         self, env: int, track: _EnvTrack, one: TensorDictBase, image: Tensor, gt_boxes: Tensor, gt_valid: Tensor
@@ -851,8 +1137,8 @@ class RerunLogger(Logger):
         """The image, the ground truth and the episode's text, at an episode's first logged step."""
         rec = self.experiment
         rec.log(f"image/env_{env}/image", rr.Image(_hwc_uint8(image, f"images[{env}]")).compress(self.jpeg_quality))
-        people = gt_boxes[gt_valid.to(gt_boxes.device)]
-        self._log_boxes(env, "ground_truth", people, GROUND_TRUTH_COLOR, [f"person {k}" for k in range(len(people))])
+        people = gt_boxes[gt_valid.to(gt_boxes.device)].cpu()
+        self._log_boxes(f"env_{env}", "ground_truth", people, [f"person {k}" for k in range(len(people))])
         text = f"episode {track.episode}"
         if "image_index" in one.keys():
             text += f" on image {int(one['image_index'].reshape(-1)[0])}"
@@ -864,25 +1150,34 @@ class RerunLogger(Logger):
         rec = self.experiment
         keys = one.keys(include_nested=True)
         iou = float(one["iou"][0])
-        self._log_boxes(env, "agent", one["box"][None], AGENT_COLOR, [f"agent (IoU {iou:.2f})"])
+        self._log_boxes(f"env_{env}", "agent", one["box"][None], [f"agent (IoU {iou:.2f})"])
         if "target_box" in keys:
-            self._log_boxes(env, "target", one["target_box"][None], TARGET_COLOR, ["target"])
+            self._log_boxes(f"env_{env}", "target", one["target_box"][None], ["target"])
         if "crop_bounds" in keys:
             bounds = one["crop_bounds"].to(torch.float64).numpy()[None] + PIXEL_OFFSET
-            rec.log(f"image/env_{env}/crop_bounds", rr.Boxes2D(array=bounds, array_format=rr.Box2DFormat.XYXY, colors=CROP_COLOR))
+            line = rr.components.Radius.ui_points(1.0)
+            rec.log(  # labelled at its top-left corner: Rerun puts a box's label under it, where the agent's often is
+                f"image/env_{env}/crop_bounds",
+                rr.Boxes2D(array=bounds, array_format=rr.Box2DFormat.XYXY, colors=CROP_COLOR, radii=line, draw_order=10.0),
+                rr.Points2D(bounds[:, :2], colors=CROP_COLOR, labels=["crop"], radii=line, draw_order=10.0),
+            )
         rec.log(f"crop/env_{env}", rr.Image(_hwc_uint8(one["pixels"], "td['pixels']")).compress(self.jpeg_quality))
         rec.log(f"agent/env_{env}/action", rr.TextLog(self.action_names[int(one["action"].argmax())], level="TRACE"))
         if "action_value" in keys:
             self._name_series(f"agent/env_{env}/q_values", self.action_names)
-            rec.log(f"agent/env_{env}/q_values", rr.Scalars(one["action_value"].to(torch.float64).numpy()))
+            rec.log(f"agent/env_{env}/q_values", rr.Scalars(_plottable(one["action_value"].to(torch.float64).numpy())))
         self._name_series(f"agent/env_{env}/reward", ["reward"])
-        rec.log(f"agent/env_{env}/reward", rr.Scalars(float(one["next", "reward"][0])))
+        rec.log(f"agent/env_{env}/reward", rr.Scalars(_plottable([float(one["next", "reward"][0])])))
         self._name_series(f"agent/env_{env}/iou", ["IoU"])
-        rec.log(f"agent/env_{env}/iou", rr.Scalars(iou))
+        rec.log(f"agent/env_{env}/iou", rr.Scalars(_plottable([iou])))
         self._log_path(env, track)
 
     def _log_path(self, env: int, track: _EnvTrack) -> None:
         if not track.path:  # pixel rectangles have no 3D path
             return
         strip = np.stack(track.path)
-        self.experiment.log(f"world/env_{env}/path", rr.LineStrips3D([strip], colors=PATH_COLOR, radii=0.01, labels=["agent path"]))
+        self.experiment.log(
+            f"world/env_{env}/path",
+            rr.LineStrips3D([strip], colors=PATH_COLOR, radii=0.01),
+            rr.Points3D(strip[:1], colors=PATH_COLOR, radii=0.03, labels=["path start"]),
+        )
