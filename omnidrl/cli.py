@@ -19,7 +19,7 @@ import torch
 from .checkpoint import CheckpointError
 from .config import PRESETS, Config, add_config_arguments, config_from_arguments, get_preset, parse_overrides
 
-__all__ = ["training_parser", "parse_training_args", "user_errors", "load_splits", "run_info"]
+__all__ = ["training_parser", "parse_training_args", "user_errors", "load_splits", "load_split", "run_info", "default_out"]
 
 
 @contextmanager
@@ -101,6 +101,20 @@ def load_splits(data: str, progress: bool = True):
     if len(train) == 0 or len(test) == 0:
         sys.exit(f"error: --data {data} needs images in both the 'train' and 'test' splits")
     return dataset, train, test
+
+
+def load_split(data: str, split: str = "test", images: int = 0, progress: bool = True):
+    """The dataset ``data`` and its ``split`` (its first ``images`` records; 0: all); a one-line
+    exit when it cannot be read or the split is empty."""
+    from .data import get_dataset
+    from .envs.factory import first_images
+
+    with user_errors(f"--data {data}: "):
+        dataset = get_dataset(data, progress=progress)
+        part = first_images(dataset.split(split), images)
+    if len(part) == 0:
+        sys.exit(f"error: the {split!r} split of {data} has no images")
+    return dataset, part
 
 
 def run_info(args: argparse.Namespace, recipe: str, env: str) -> dict:

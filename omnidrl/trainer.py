@@ -34,9 +34,11 @@ from .checkpoint import rng_state, set_rng_state
 from .config import Config
 from .envs.base import BoxSearchEnv
 from .envs.factory import first_images, make_env
-from .evaluation import evaluate
+from .evaluation import evaluate, format_paper_table
+from .io import write_json
 from .objectives import dqn_loss_with_values
 from .replay import replay_view
+from .run import RunFolder
 
 __all__ = ["Learner", "Trainer", "Evaluator", "log_collected", "terminate_as_interrupt"]
 
@@ -209,7 +211,9 @@ class Trainer:
             exploration), by name; their states are checkpointed.
         config: the run's configuration (its ``train`` section drives the loop).
         evaluator: the periodic and final evaluation (:class:`Evaluator`).
-        checkpoint_path: where checkpoints go; run: plain data stored with them.
+        folder: the run's :class:`~omnidrl.run.RunFolder` (checkpoints and ``metrics.json`` go
+            there; a folder prepared with ``--resume`` is continued from its checkpoint).
+        run: plain data stored with checkpoints and metrics (recipe, environment, data, seed).
         demonstrations: an oracle policy whose transitions seed the buffer (``config.expert``).
         env_factory, workers: with ``workers > 1``, TorchRL's ``MultiSyncCollector`` over
             ``workers`` copies of ``env_factory()``.
@@ -222,7 +226,7 @@ class Trainer:
     learner: Learner
     config: Config
     evaluator: Callable[[int], dict]
-    checkpoint_path: Path
+    folder: RunFolder
     run: dict
     schedules: dict = field(default_factory=dict)
     demonstrations: Callable | None = None
@@ -238,12 +242,14 @@ class Trainer:
         if self.workers > 1 and any(isinstance(m, GreedyIoUPolicy) for m in self.policy.modules()):
             raise ValueError("--workers > 1 needs the oracle's aids off (--guided 0 --margin 0): the oracle reads "
                              "the environment of this process")
-        self.checkpoint_path = Path(self.checkpoint_path)
+        self.checkpoint_path = self.folder.checkpoint_path
         self.logger = None
         self.frames, self.updates, self.elapsed_before = 0, 0, 0.0
         self.curve: list[dict] = []
         self.stats: dict[str, float] = {}
         self._start = time.time()
+        if self.folder.checkpoint is not None:
+            self.restore(self.folder.checkpoint["training"])
 
     # ------------------------------------------------------------------ state
     def elapsed(self) -> float:
@@ -301,9 +307,10 @@ class Trainer:
                          total_frames=total, device=self.device)
 
     # ------------------------------------------------------------------ the loop
-    def fit(self, logger=None, resumed: bool = False) -> dict:
-        """Train to ``config.train.total_frames``, checkpoint, evaluate on the whole test split;
-        returns the final metrics (with the learning curve under ``curve``).
+    def fit(self, logger=None) -> dict:
+        """Train to ``config.train.total_frames``, checkpoint, evaluate on the whole test split,
+        write ``metrics.json`` and print the paper's table; returns the final metrics (with the
+        learning curve under ``curve``).
 
         ``logger``: a :class:`~omnidrl.logging.RerunLogger` (or None) streaming env slot 0's
         transitions, every update's scalars and every evaluation.
@@ -311,7 +318,9 @@ class Trainer:
         """
         train = self.config.train
         self.logger = logger
-        if self.demonstrations is not None and self.config.expert.demo_frames and not resumed:
+        if logger is not None:
+            logger.log_hparams({**self.run, "config": self.config.to_dict()})
+        if self.demonstrations is not None and self.config.expert.demo_frames and self.folder.checkpoint is None:
             self._demonstrate()
         collector = self._collector(train.total_frames - self.frames)
         bar = tqdm(total=train.total_frames, initial=self.frames, desc=self.name, unit="frame", disable=not self.progress)
@@ -370,4 +379,9 @@ class Trainer:
         if self.logger is not None:
             self.logger.log_eval({k: v for k, v in metrics.items() if isinstance(v, (int, float)) and not isinstance(v, bool)},
                                  self.frames)
+        metrics.update(preset=self.config.name, **{k: v for k, v in self.run.items() if k in ("recipe", "env", "data", "seed")})
+        write_json(self.folder.metrics_path, metrics)
+        print(format_paper_table({f"{self.name}": metrics}))
+        recording = f", {logger.file_name}" if logger is not None else ""
+        print(f"wrote {self.folder.path}/checkpoint.pt, metrics.json{recording}")
         return metrics

@@ -21,19 +21,18 @@ from omnidrl.checkpoint import seed_everything
 from omnidrl.cli import default_out, load_splits, parse_training_args, run_info, training_parser, user_errors
 from omnidrl.data.unwarp import Unwarper
 from omnidrl.envs import EnvFactory, GreedyIoUPolicy, make_env
-from omnidrl.evaluation import format_paper_table
-from omnidrl.io import write_json
 from omnidrl.logging import RerunLogger
 from omnidrl.modules import BoltzmannExploration, DQNNet, GuidedExploration
 from omnidrl.objectives import ExpertMarginLoss
 from omnidrl.run import RunFolder
 from omnidrl.trainer import Evaluator, Learner, Trainer
 
+
 RECIPE = "caicedo"
 
 
 def main(argv=None) -> dict:
-    args, cfg = parse_training_args(argv, training_parser(__doc__.split("\n")[0], unwarp=True))
+    args, cfg = parse_training_args(argv, training_parser(__doc__.split("\n")[0], default_preset="quick", unwarp=True))
     kind, recipe = ("panorama", f"{RECIPE}-unwarp") if args.unwarp else ("image", RECIPE)
     run = run_info(args, RECIPE, kind)
     with user_errors():  # a finished run is never overwritten, a resume must be the same run
@@ -44,14 +43,13 @@ def main(argv=None) -> dict:
 
     # data: training slots draw random train images; evaluation walks the test split
     dataset, train_set, test_set = load_splits(args.data, show)
-    unwarper = Unwarper(dataset.camera) if args.unwarp else None  # the panorama around the mirror axis
-    # environment and agent: the DQN-only network and TorchRL's QValueActor over it (honouring the no-undo action_mask)
+    # environment and agent: the DQN-only network, TorchRL's QValueActor over it (honouring the no-undo mask)
     with user_errors(f"preset {cfg.name!r}: "):  # a value the environment or the network rejects: one line
+        unwarper = Unwarper(dataset.camera) if args.unwarp else None  # the panorama around the mirror axis
         env = make_env(train_set, cfg, kind=kind, device=args.device, seed=args.seed, unwarper=unwarper)
-        net = DQNNet(cfg.env.crop_size, extra_dim(env), hidden=cfg.network.hidden)
-    agent = Agent(net.to(args.device), env)
+        agent = Agent(DQNNet(cfg.env.crop_size, extra_dim(env), hidden=cfg.network.hidden).to(args.device), env)
 
-    # exploration: Boltzmann (the paper); the greedy IoU oracle labels every step and guides some actions
+    # exploration; the greedy IoU oracle labels every step and guides some actions (Caicedo & Lazebnik)
     exploration = BoltzmannExploration(*cfg.exploration.temperature, cfg.exploration.anneal_frames)
     labeller = GreedyIoUPolicy(env, trigger_iou=cfg.expert.expert_trigger_iou or None, action_key="expert_action",
                                value_key="expert_value")
@@ -59,8 +57,6 @@ def main(argv=None) -> dict:
                                generator=env.rng)
     oracle_aids = max(cfg.expert.guided) > 0 or cfg.loss.expert_margin > 0
     policy = TensorDictSequential(agent.actor, exploration, *([labeller, guided] if oracle_aids else []))
-
-    # replay: uniform sampling (the paper's), memory-mapped in the run folder for big buffers
     storage = (LazyMemmapStorage(cfg.buffer.buffer_size, scratch_dir=folder.path / "replay") if cfg.buffer.memmap_buffer
                else LazyTensorStorage(cfg.buffer.buffer_size))
     buffer = TensorDictReplayBuffer(storage=storage, batch_size=cfg.buffer.batch_size)
@@ -72,31 +68,22 @@ def main(argv=None) -> dict:
     target_updater = HardUpdate(dqn_loss, value_network_update_interval=max(cfg.loss.target_update - 1, 1))
     margin_loss = ExpertMarginLoss(agent.actor, iou_threshold=env.iou_threshold) if cfg.loss.expert_margin > 0 else None
     augment = make_augmentation(cfg.augment)  # photometric augmentation of replayed crops (off in the paper's presets)
-    optimizer = torch.optim.Adam(net.parameters(), lr=cfg.optim.lr, fused=True)
+    optimizer = torch.optim.Adam(agent.network.parameters(), lr=cfg.optim.lr, fused=True)
     learner = Learner(dqn_loss, target_updater, optimizer, grad_clip=cfg.optim.grad_clip, margin_loss=margin_loss,
                       margin_weight=cfg.loss.expert_margin, augment=augment)
 
-    # the loop: collect, store, update, anneal, evaluate on a test subset, checkpoint
+    # the loop: collect, store, update, anneal, evaluate on a test subset, checkpoint; then the whole test split
     evaluator = Evaluator(test_set, cfg, agent, kind=kind, device=args.device, seed=args.seed, unwarper=unwarper, progress=show)
     with user_errors():
-        trainer = Trainer(env, policy, agent, buffer, learner, cfg, evaluator, folder.checkpoint_path, run,
+        trainer = Trainer(env, policy, agent, buffer, learner, cfg, evaluator, folder, run,
                           schedules={"exploration": exploration, "guided": guided},
                           demonstrations=GreedyIoUPolicy(env, trigger_iou=cfg.expert.expert_trigger_iou or None),
                           env_factory=EnvFactory(args.data, "train", cfg, kind=kind, device=args.device, seed=args.seed),
                           workers=args.workers, device=args.device, progress=show, name=f"{recipe} [{cfg.name}]")
-    if folder.checkpoint is not None:
-        trainer.restore(folder.checkpoint["training"])
-    folder.start()
-    logger = RerunLogger(folder.path.name, folder.path.parent, spawn=args.rerun_spawn, connect=args.rerun_connect,
-                         log_every=args.rerun_every, action_names=env.action_names, file_name=folder.recording_name)
-    with logger:
-        logger.log_hparams({**run, "config": cfg.to_dict()})
-        metrics = trainer.fit(logger, resumed=args.resume)
-    metrics.update(seed=args.seed, preset=cfg.name, data=args.data, recipe=RECIPE, env=kind)
-    write_json(folder.metrics_path, metrics)
-    print(format_paper_table({f"{recipe} ({cfg.name})": metrics}))
-    print(f"wrote {folder.path}/checkpoint.pt, metrics.json, {folder.recording_name}")
-    return metrics
+    folder.start()  # (with --overwrite, the old run's files go now)
+    with RerunLogger(folder.path.name, folder.path.parent, spawn=args.rerun_spawn, connect=args.rerun_connect,
+                     log_every=args.rerun_every, action_names=env.action_names, file_name=folder.recording_name) as logger:
+        return trainer.fit(logger)
 
 
 if __name__ == "__main__":

@@ -23,14 +23,12 @@ import torch
 from tqdm.auto import tqdm
 
 from omnidrl.baselines import ExhaustiveSearch, GridSpec, baseline_metrics, exhaustive_grid, match_people
-from omnidrl.data import get_dataset
-from omnidrl.data.dataset import DatasetError
 from omnidrl.evaluation import format_paper_table
 from omnidrl.geometry import box_overlap
 from omnidrl.agent import Agent, checkpoint_config
 from omnidrl.checkpoint import load_checkpoint
-from omnidrl.cli import user_errors
-from omnidrl.envs import first_images, make_env
+from omnidrl.cli import load_split, user_errors
+from omnidrl.envs import make_env
 from omnidrl.io import write_json
 
 
@@ -80,13 +78,7 @@ def main(argv=None) -> dict:
     except ValueError as exc:
         sys.exit(f"error: grid: {exc}")
     data = args.data or run["data"]
-    try:
-        dataset = get_dataset(data, progress=show)
-        test_set = first_images(dataset.split(args.split), args.images)
-    except (DatasetError, ValueError) as exc:
-        sys.exit(f"error: --data {data}: {exc}")
-    if len(test_set) == 0:
-        sys.exit(f"error: the {args.split!r} split of {data} has no images")
+    dataset, test_set = load_split(data, args.split, args.images, show)
     out = Path(args.out or f"logs/exhaustive-{Path(args.checkpoint).resolve().parent.name}")
 
     env = make_env(test_set, preset, kind="omni", mode="eval", num_envs=1, device=args.device)

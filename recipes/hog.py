@@ -25,10 +25,8 @@ import torch
 from tqdm.auto import tqdm
 
 from omnidrl.baselines import HOGBaseline, HOGSettings, baseline_metrics, match_people
-from omnidrl.data import get_dataset
-from omnidrl.data.dataset import DatasetError
+from omnidrl.cli import load_split
 from omnidrl.evaluation import format_paper_table
-from omnidrl.envs import first_images
 from omnidrl.io import write_json
 
 PLACEHOLDER = (1.0, 0.0, 0.0, 0.5, 1.0)  # the box of an image without a detection (never scored)
@@ -60,13 +58,7 @@ def main(argv=None) -> dict:
     cv2.setNumThreads(args.threads)
     torch.set_num_threads(args.threads)
     show = not args.no_progress
-    try:
-        dataset = get_dataset(args.data, progress=show)
-        test_set = first_images(dataset.split(args.split), args.images)
-    except (DatasetError, ValueError) as exc:
-        sys.exit(f"error: --data {args.data}: {exc}")
-    if len(test_set) == 0:
-        sys.exit(f"error: the {args.split!r} split of {args.data} has no images")
+    dataset, test_set = load_split(args.data, args.split, args.images, show)
     out = Path(args.out or f"logs/hog-{args.mode}")
 
     settings = HOGSettings(scale=args.scale, hit_threshold=args.hit_threshold, upscale=args.upscale if args.mode != "panorama" else 1.0)
