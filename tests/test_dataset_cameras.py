@@ -255,3 +255,29 @@ def test_make_dataset_camera_pool(tmp_path, one_thread):
     assert len(data.cameras) == 3 and all(isinstance(c, OCamCamera) for c in data.cameras)
     with pytest.raises(SystemExit):
         recipe.parse_args(["--out", str(tmp_path / "x"), "--num-images", "1", "--seed", "0", "--camera-pool", "-2"])
+
+
+def test_a_union_of_datasets_keeps_each_images_camera_and_splits(tmp_path, write_tiny_dataset):
+    """get_dataset("a+b"): records part after part, cameras side by side, splits and subsets per part,
+    and an environment over it that crops each image through its own camera."""
+    import torch
+
+    from omnidrl.config import get_preset
+    from omnidrl.data.dataset import DatasetUnion, get_dataset
+    from omnidrl.envs import first_images, make_env
+
+    a = write_tiny_dataset(tmp_path / "a", train=2)
+    b = write_tiny_dataset(tmp_path / "b", train=3)
+    union = get_dataset(f"{a}+{b}", progress=False)
+    assert isinstance(union, DatasetUnion) and len(union) == 8 and union.camera_index.tolist() == [0] * 4 + [1] * 4
+    assert [r.split for r in union.split("train").records] == ["train"] * 5
+    assert len(union.split("test")) == 3
+    single_a, single_b = get_dataset(str(a), progress=False), get_dataset(str(b), progress=False)
+    assert torch.equal(union.load_image(5), single_b.load_image(1)) and union.image_path(5) == single_b.image_path(1)
+    boxes, valid = union.boxes()
+    assert torch.equal(boxes[:4], single_a.boxes()[0]) and valid.shape == (8, 1)
+    assert first_images(union.split("test"), 1).records == single_a.split("test").records[:1]
+    env = make_env(union.split("test"), get_preset("smoke"), mode="eval", num_envs=3)
+    assert len(env.cameras) == 2 and env.reset()["pixels"].shape == (3, 3, 48, 48)
+    with pytest.raises(Exception, match="at least two"):
+        DatasetUnion([single_a])

@@ -137,6 +137,7 @@ __all__ = [
     "BUILTIN_DATASETS",
     "default_cache_dir",
     "get_dataset",
+    "DatasetUnion",
     "build_synthetic",
     "sample_camera",
     "sample_fisheye_camera",
@@ -537,14 +538,98 @@ class OmniDataset:
         ``P`` is the largest number of people in one image (at least 1); rows past an
         image's people are zeros with ``valid`` False.
         """
-        P = max([1] + [len(r.people) for r in self.records])
-        boxes = torch.zeros((len(self), P, 5), dtype=torch.float32)
-        valid = torch.zeros((len(self), P), dtype=torch.bool)
-        for i, rec in enumerate(self.records):
-            if rec.people:
-                boxes[i, : len(rec.people)] = torch.tensor([p.box for p in rec.people], dtype=torch.float32)
-                valid[i, : len(rec.people)] = True
-        return boxes, valid
+        return _boxes(self.records)
+
+
+class DatasetUnion:
+    """Several datasets used as one: ``get_dataset("synth-921+synth-dr")``.
+
+    Records come part after part, each keeping its own images and camera; the cameras of all
+    parts stand side by side (named ``<part>/<camera>``), so an environment built on the union
+    searches each image through its own camera. All parts must have one image size. It offers
+    what training and evaluation read of an :class:`OmniDataset`: ``records``, ``cameras``,
+    ``camera_index``, ``camera_of``, ``split``, ``subset``, ``image_path``, ``load_image(s)``,
+    ``verify_images`` and ``boxes``.
+    """
+
+    def __init__(self, parts: Sequence[OmniDataset], name: str | None = None) -> None:
+        if len(parts) < 2:
+            raise DatasetError("a union needs at least two datasets")
+        size = parts[0].cameras[0].image_size
+        for part in parts:
+            if part.cameras[0].image_size != size:
+                raise DatasetError(f"cannot join {parts[0].name!r} and {part.name!r}: their images are "
+                                   f"{size[0]}x{size[1]} and {part.cameras[0].width}x{part.cameras[0].height}")
+        self.parts = list(parts)
+        self.name = name or "+".join(p.name for p in parts)
+        self.records = [r for p in parts for r in p.records]
+        self.cameras = [c for p in parts for c in p.cameras]
+        self.camera_names = [f"{p.name}/{n}" for p in parts for n in p.camera_names]
+        self._where = [(k, i) for k, p in enumerate(parts) for i in range(len(p))]
+        offsets = np.cumsum([0] + [len(p.cameras) for p in parts])[:-1]
+        index = [int(o) + (0 if p.camera_index is None else int(p.camera_index[i])) for o, p in zip(offsets, parts)
+                 for i in range(len(p))]
+        self.camera_index = torch.tensor(index, dtype=torch.long) if len(self.cameras) > 1 else None
+        self.root = parts[0].root
+        self.meta = {"parts": [p.name for p in parts]}
+
+    @property
+    def camera(self):
+        if len(self.cameras) > 1:
+            raise DatasetError(f"{self.name!r} holds {len(self.cameras)} cameras: use cameras with camera_index")
+        return self.cameras[0]
+
+    def camera_of(self, i: int):
+        k, j = self._where[i]
+        return self.parts[k].camera_of(j)
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def __repr__(self) -> str:
+        return f"DatasetUnion(name={self.name!r}, images={len(self)}, parts={[p.name for p in self.parts]})"
+
+    def subset(self, records: Sequence[ImageRecord], name: str):
+        """The union of each part's subset holding these records (part after part)."""
+        keep = {id(r) for r in records}
+        parts = [p.subset([r for r in p.records if id(r) in keep], f"{p.name}[{name}]") for p in self.parts]
+        parts = [p for p in parts if len(p)]
+        if len(parts) == 1:
+            return parts[0]
+        return DatasetUnion(parts, name) if parts else self.parts[0].subset([], name)
+
+    def split(self, name: str):
+        return self.subset([r for r in self.records if r.split == name], f"{self.name}:{name}")
+
+    def image_path(self, i: int) -> Path:
+        k, j = self._where[i]
+        return self.parts[k].image_path(j)
+
+    def load_image(self, i: int) -> Tensor:
+        k, j = self._where[i]
+        return self.parts[k].load_image(j)
+
+    def verify_images(self, progress: bool = False) -> None:
+        for p in self.parts:
+            p.verify_images(progress)
+
+    def load_images(self, progress: bool = False) -> Tensor:
+        return torch.cat([p.load_images(progress) for p in self.parts])
+
+    def boxes(self) -> tuple[Tensor, Tensor]:
+        return _boxes(self.records)
+
+
+def _boxes(records: Sequence[ImageRecord]) -> tuple[Tensor, Tensor]:
+    """Ground truth boxes ``(N, P, 5)`` float32 and their validity ``(N, P)`` of ``records`` (see :meth:`OmniDataset.boxes`)."""
+    P = max([1] + [len(r.people) for r in records])
+    boxes = torch.zeros((len(records), P, 5), dtype=torch.float32)
+    valid = torch.zeros((len(records), P), dtype=torch.bool)
+    for i, rec in enumerate(records):
+        if rec.people:
+            boxes[i, : len(rec.people)] = torch.tensor([p.box for p in rec.people], dtype=torch.float32)
+            valid[i, : len(rec.people)] = True
+    return boxes, valid
 
 
 # ---------------------------------------------------------------------- reading
@@ -1213,6 +1298,8 @@ def get_dataset(name_or_path: str | os.PathLike, cache_dir: str | os.PathLike | 
     same name (write ``./synth-921`` for a local folder).
     """
     key = str(name_or_path)
+    if "+" in key and not Path(key).expanduser().is_dir():
+        return DatasetUnion([get_dataset(part, cache_dir, progress) for part in key.split("+")], key)
     if key in BUILTIN_DATASETS:
         spec = BUILTIN_DATASETS[key]
         base = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
