@@ -20,6 +20,7 @@ from __future__ import annotations
 import os
 import re
 import shutil
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -49,6 +50,10 @@ def check_writable_folder(path: Path, flag: str = "--out") -> None:
         raise RunError(f"{flag} {path}: {parent} is not a folder")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise RunError(f"{flag} {path}: {parent} is not writable")
+    try:  # what permissions do not tell (read-only or pseudo file systems): a probe, removed at once
+        os.rmdir(tempfile.mkdtemp(prefix=".probe-", dir=parent))
+    except OSError as exc:
+        raise RunError(f"{flag} {path}: cannot create anything in {parent} ({exc.strerror})") from None
 
 
 def _flat(config: dict) -> dict:

@@ -134,6 +134,10 @@ def test_bad_output_folders_are_refused_before_anything_loads(trained, tmp_path,
                      (recipe("detect").main, ["--checkpoint", out / "checkpoint.pt", "--data", data, "--out", a_file, "--no-progress"])):
         text = exit_message(fn, *args, capsys=capsys)
         assert str(a_file) in text and ("not a folder" in text)
+    if Path("/proc").is_dir():  # writable by its permissions for root, yet nothing can be created there
+        text = exit_message(recipe("detect").main, "--checkpoint", out / "checkpoint.pt", "--data", data, "--out",
+                            "/proc/omnidrl-out", "--no-progress", capsys=capsys)
+        assert "cannot create anything in /proc" in text
     if os.geteuid() != 0:  # root writes anywhere
         locked = tmp_path / "locked"
         locked.mkdir(mode=0o500)
