@@ -40,7 +40,7 @@ from .objectives import dqn_loss_with_values
 from .replay import replay_view
 from .run import RunFolder
 
-__all__ = ["Learner", "Trainer", "Evaluator", "log_collected", "terminate_as_interrupt"]
+__all__ = ["Learner", "Trainer", "Evaluator", "log_collected", "stop_on_signals", "StopRequest"]
 
 
 class Learner:
@@ -179,21 +179,41 @@ def _scalar(value):
     return None if value is None else float(value)
 
 
+class StopRequest:
+    """Ctrl-C and SIGTERM as a request to stop at the next safe point (see :func:`stop_on_signals`)."""
+
+    def __init__(self) -> None:
+        self.requested = False
+
+    def check(self) -> None:
+        """Raise :class:`KeyboardInterrupt` here, at a safe point, when a stop was asked for."""
+        if self.requested:
+            raise KeyboardInterrupt
+
+
 @contextmanager
-def terminate_as_interrupt():
-    """Within the block, SIGTERM raises :class:`KeyboardInterrupt` as Ctrl-C does (so both checkpoint)."""
+def stop_on_signals():
+    """Within the block, the first SIGINT (Ctrl-C) or SIGTERM only sets ``requested`` on the
+    :class:`StopRequest` it yields, which the loop checks between updates: an interrupt raised in
+    the middle of a library call could leave it half done (TorchRL's loss turns one into another
+    error). A second signal interrupts at once."""
+    stop = StopRequest()
+
     def handler(signum, frame):
-        raise KeyboardInterrupt
+        if stop.requested:
+            raise KeyboardInterrupt
+        stop.requested = True
 
     try:
-        previous = signal.signal(signal.SIGTERM, handler)
+        previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
     except ValueError:  # not the main thread: leave signals alone
-        yield
+        yield stop
         return
     try:
-        yield
+        yield stop
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, old in previous.items():
+            signal.signal(sig, old)
 
 
 @dataclass
@@ -314,7 +334,8 @@ class Trainer:
 
         ``logger``: a :class:`~omnidrl.logging.RerunLogger` (or None) streaming env slot 0's
         transitions, every update's scalars and every evaluation.
-        Ctrl-C or SIGTERM writes a checkpoint, then exits with a message naming ``--resume``.
+        Ctrl-C or SIGTERM (:func:`stop_on_signals`) stops after the current update, writes a
+        checkpoint, then exits with a message naming ``--resume``.
         """
         train = self.config.train
         self.logger = logger
@@ -327,8 +348,9 @@ class Trainer:
         last_ckpt = last_eval = self.frames
         temperature = self.schedules.get("exploration")
         try:
-            with terminate_as_interrupt():
+            with stop_on_signals() as stop:
                 for data in collector:
+                    stop.check()
                     if self.frames >= train.total_frames:
                         break
                     self.frames += data.numel()
@@ -340,6 +362,7 @@ class Trainer:
                         module.step(data.numel())
                     if len(self.buffer) >= train.warmup_frames:
                         for _ in range(train.updates_per_batch):
+                            stop.check()
                             self.update(self.buffer.sample().to(self.device))
                         collector.update_policy_weights_()
                     if self.logger is not None:
