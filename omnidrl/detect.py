@@ -43,7 +43,15 @@ from .envs import OmniDetectionEnv
 from .evaluation import run_pairs, score_starts
 from .geometry import box_iou, box_mask, box_outline
 
-__all__ = ["Detection", "Detector", "read_frames", "IMAGE_SUFFIXES", "VIDEO_SUFFIXES", "FrameError"]
+__all__ = ["Detection", "Detector", "read_frames", "resolve_device", "coco_results", "draw_detections", "IMAGE_SUFFIXES",
+           "VIDEO_SUFFIXES", "FrameError"]
+
+
+def resolve_device(device: str) -> str:
+    """``"auto"``: CUDA when torch sees a GPU, else the CPU; anything else as given."""
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return device
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
@@ -267,7 +275,9 @@ def _frame_tensor(bgr: np.ndarray) -> Tensor:
 
 def read_frames(source: str | os.PathLike) -> Iterator[tuple[str, Tensor | FrameError]]:
     """Frames ``(name, (3, H, W) uint8 RGB)`` of an image file, a folder of images (sorted by
-    name) or a video file; video frames are named ``<file>#<index>``.
+    name), a video file, a camera (``"0"``, ``"1"``, ...: OpenCV's device index) or a stream
+    URL OpenCV opens (``rtsp://``, ``http://``, ...); video and live frames are named
+    ``<source>#<index>``. A live source is read until it ends (Ctrl-C stops the caller).
 
     An image that cannot be read (missing, truncated, not an image) comes as
     ``(name, FrameError)`` in its place, so a caller can report it and go on with the others.
@@ -280,6 +290,14 @@ def read_frames(source: str | os.PathLike) -> Iterator[tuple[str, Tensor | Frame
     """
     import cv2
 
+    text = str(source)
+    if text.isdigit() or "://" in text:  # a camera or a stream
+        capture = cv2.VideoCapture(int(text) if text.isdigit() else text)
+        ok, first = capture.read() if capture.isOpened() else (False, None)
+        if not ok or first is None:
+            capture.release()
+            raise FrameError(f"{text}: OpenCV could not read a frame from this camera or stream")
+        return _read_video(text, capture, first)
     path = Path(source)
     if not path.exists():
         raise FileNotFoundError(f"input not found: {path}")
@@ -309,7 +327,7 @@ def _read_images(files: list[Path]) -> Iterator[tuple[str, Tensor | FrameError]]
             yield str(f), FrameError(str(exc) if str(f) in str(exc) else f"{f}: {exc}")
 
 
-def _read_video(path: Path, capture, first: np.ndarray) -> Iterator[tuple[str, Tensor]]:
+def _read_video(path, capture, first: np.ndarray) -> Iterator[tuple[str, Tensor]]:
     try:
         frame, index = first, 0
         while frame is not None:
@@ -319,3 +337,51 @@ def _read_video(path: Path, capture, first: np.ndarray) -> Iterator[tuple[str, T
             index += 1
     finally:
         capture.release()
+
+
+# ---------------------------------------------------------------------- outputs
+def coco_results(frames: list[dict]) -> dict:
+    """A COCO-format results document of detection lines (``detections.jsonl``'s, in the input's pixels).
+
+    ``images`` lists each frame (``id`` = its frame index, ``file_name`` its source);
+    ``annotations`` each detection: ``bbox`` ``[x, y, w, h]`` enclosing its outline,
+    ``segmentation`` the outline as one polygon, ``area`` the polygon's, ``score``,
+    ``category_id`` 1 (person), and beyond COCO's fields ``rbox`` (the enclosing rotated box)
+    and ``world`` (the floor position and box in metres: ``x, y, rho, beta, z, width, height``).
+    """
+    from .rbox import polygon_area
+
+    images, annotations = [], []
+    for line in frames:
+        images.append({"id": line["frame"], "file_name": line["source"]})
+        for d in line["detections"]:
+            outline = np.asarray(d["outline"], dtype=np.float64)
+            lo, hi = outline.min(0), outline.max(0)
+            annotations.append({
+                "id": len(annotations) + 1, "image_id": line["frame"], "category_id": 1, "score": d["score"],
+                "bbox": [round(float(v), 2) for v in (lo[0], lo[1], hi[0] - lo[0], hi[1] - lo[1])],
+                "segmentation": [[round(float(v), 2) for v in outline.reshape(-1)]],
+                "area": round(polygon_area(outline), 2), "iscrowd": 0, "rbox": d["rbox"],
+                "world": {k: d[k] for k in ("x", "y", "rho", "beta", "z", "width", "height")},
+            })
+    return {"images": images, "annotations": annotations, "categories": [{"id": 1, "name": "person"}]}
+
+
+def draw_detections(image: Tensor, detections: list[dict], camera=None, scale: tuple[float, float] = (1.0, 1.0)) -> np.ndarray:
+    """A BGR picture of a frame (3, H, W) uint8 RGB with each detection's outline, score and, with
+    ``camera`` (the searched camera; ``scale`` maps its pixels to the frame's), its floor position."""
+    import cv2
+
+    bgr = np.ascontiguousarray(image.permute(1, 2, 0).cpu().numpy()[..., ::-1])
+    thick = max(1, round(bgr.shape[0] / 320))
+    for d in detections:
+        outline = np.round(np.asarray(d["outline"])).astype(np.int32)
+        cv2.polylines(bgr, [outline], True, (40, 40, 230), thick, cv2.LINE_AA)
+        x, y = outline.min(0)
+        cv2.putText(bgr, f"{d['score']:.2f}", (int(x), int(y) - 3), cv2.FONT_HERSHEY_SIMPLEX, 0.4 * thick, (40, 40, 230), thick)
+        if camera is not None:
+            foot = torch.tensor([d["x"], d["y"], d["z"]], dtype=torch.float64)
+            u, v = camera.to("cpu", torch.float64).project_world(foot).tolist()
+            centre = (int(round((u + 0.5) / scale[0] - 0.5)), int(round((v + 0.5) / scale[1] - 0.5)))
+            cv2.circle(bgr, centre, 2 * thick, (40, 200, 240), -1, cv2.LINE_AA)
+    return bgr

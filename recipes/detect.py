@@ -22,12 +22,13 @@ import time
 from itertools import islice
 from pathlib import Path
 
+import cv2
 import torch
 from tqdm.auto import tqdm
 
 from omnidrl.camera import CalibrationError
 from omnidrl.cli import user_errors
-from omnidrl.detect import Detector, FrameError, read_frames
+from omnidrl.detect import Detector, FrameError, coco_results, draw_detections, read_frames, resolve_device
 from omnidrl.evaluation import multi_person_metrics
 from omnidrl.geometry import box_iou
 from omnidrl.logging import RerunLogger, detection_blueprint
@@ -41,7 +42,7 @@ def parse_args(argv) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--checkpoint", required=True, help="checkpoint.pt of a world-box agent (multitask_ddqn.py, ddqn.py)")
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--input", help="an image, a folder of images or a video file")
+    src.add_argument("--input", help="an image, a folder of images, a video file, a camera (0, 1, ...) or a stream URL")
     src.add_argument("--data", help="a dataset (built-in name or folder): detect on its images and score against its people")
     p.add_argument("--calibration", help="the camera's calibration: YAML (omnidrl / OpenCV omnidir) or OCamCalib calib_results.txt; needed with --input")
     p.add_argument("--split", default="test", help="with --data: the split to use ('all' for every image)")
@@ -58,7 +59,9 @@ def parse_args(argv) -> argparse.Namespace:
     p.add_argument("--merge-iou", type=float, default=0.3, help="proposals overlapping a detection more than this are merged")
     p.add_argument("--select-threshold", type=float, default=0.5, help="classifier score a start needs to be searched")
     p.add_argument("--min-score", type=float, default=0.0, help="drop detections scoring below this")
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, ... or auto (CUDA when available)")
+    p.add_argument("--save-images", action="store_true", help="also write every frame with its detections to <out>/frames/")
+    p.add_argument("--save-video", action="store_true", help="also write the frames with their detections as <out>/detections.mp4")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's choice)")
     p.add_argument("--no-record", action="store_true", help="do not write the Rerun recording")
     p.add_argument("--rerun-spawn", action="store_true", help="also open the Rerun viewer")
@@ -103,11 +106,12 @@ def _load(dataset, i: int):
 
 def default_out(args) -> Path:
     """``logs/detect-<name>-<8 hex digits of the input's resolved path>``: one folder per input."""
-    source = str(Path(args.input).resolve()) if args.input else f"{args.data}:{args.split}"
+    live = args.input and (args.input.isdigit() or "://" in args.input)  # a camera or a stream
+    source = args.input if live else str(Path(args.input).resolve()) if args.input else f"{args.data}:{args.split}"
     return Path("logs") / f"detect-{Path(args.input or args.data).stem or 'frames'}-{hashlib.sha1(source.encode()).hexdigest()[:8]}"
 
 
-RESULT_FILES = ("detections.jsonl", "metrics.json", "detections.rrd")
+RESULT_FILES = ("detections.jsonl", "detections.coco.json", "metrics.json", "detections.rrd", "detections.mp4", "frames")
 
 
 def resize(frame: torch.Tensor, camera) -> torch.Tensor:
@@ -122,6 +126,7 @@ def resize(frame: torch.Tensor, camera) -> torch.Tensor:
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    args.device = resolve_device(args.device)
     if args.threads:
         torch.set_num_threads(args.threads)
     show = not args.no_progress
@@ -160,6 +165,7 @@ def main(argv=None) -> dict:
                              file_name="detections.rrd", blueprint=detection_blueprint())
     iou_cameras = [c.to("cpu", torch.float64) for c in search_cameras]
     results, scored_truth, result_iou, failed, people, start = [], [], [], [], 0, time.perf_counter()
+    lines, video = [], None  # every frame's detection line (for the COCO file), the --save-video writer
     outlines, annotated = [], []  # with --rbox-annotations: each annotated frame's outlines and scores, and its people
     done = 0
     bar = tqdm(total=total, desc="detecting", unit="frame", disable=not show)
@@ -169,9 +175,22 @@ def main(argv=None) -> dict:
         nonlocal people, done
         camera, scale = search_cameras[k], (search_cameras[k].width / cameras[k].width, search_cameras[k].height / cameras[k].height)
         images = torch.stack([f for _, _, f in batch])
+        nonlocal video
         for (index, name, image), dets in zip(batch, detectors[k].detect(images)):
-            jsonl.write(json.dumps({"frame": index, "source": name, "detections": [d.to_json(scale) for d in dets]}) + "\n")
+            line = {"frame": index, "source": name, "detections": [d.to_json(scale) for d in dets]}
+            jsonl.write(json.dumps(line) + "\n")
             jsonl.flush()
+            lines.append(line)
+            if args.save_images or args.save_video:
+                picture = draw_detections(image, [d.to_json() for d in dets], camera)
+                if args.save_images:
+                    (out / "frames").mkdir(exist_ok=True)
+                    cv2.imwrite(str(out / "frames" / f"{index:06d}.jpg"), picture)
+                if args.save_video:
+                    if video is None:
+                        video = cv2.VideoWriter(str(out / "detections.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 10.0,
+                                                (picture.shape[1], picture.shape[0]))
+                    video.write(picture)  # every frame has the calibration's size
             if rboxes is not None and Path(name).name in rboxes:
                 outlines.append(([d.image_outline(scale) for d in dets], [d.score for d in dets]))
                 annotated.append(rboxes[Path(name).name].rboxes)
@@ -216,6 +235,8 @@ def main(argv=None) -> dict:
             bar.close()
             if logger is not None:
                 logger.close()
+            if video is not None:
+                video.release()
     elapsed = time.perf_counter() - start
     metrics = {"frames": done, "failed_frames": failed, "detections": people, "seconds": elapsed,
                "frames_per_s": done / elapsed if elapsed else 0.0, "net_evals_per_frame": sum(d.net_evals for d in detectors) / max(done, 1),
@@ -237,9 +258,10 @@ def main(argv=None) -> dict:
                   f"matched IoU {scored['matched_iou']:.3f}  ({int(scored['true_positives'])} of {int(scored['people'])} people, "
                   f"{int(scored['detections'])} detections, {len(annotated)} frames)")
     metrics.update(scale=args.scale)
+    write_json(out / "detections.coco.json", coco_results(lines))
     write_json(out / "metrics.json", metrics)
     print(f"{done} frame(s), {people} detection(s), {metrics['frames_per_s']:.2f} frames/s; wrote {out}/detections.jsonl"
-          + ("" if args.no_record else ", detections.rrd") + ", metrics.json")
+          + ("" if args.no_record else ", detections.rrd") + ", detections.coco.json, metrics.json")
     if failed:
         print(f"error: {len(failed)} frame(s) could not be searched (listed above and under failed_frames in metrics.json)",
               file=sys.stderr)

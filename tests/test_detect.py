@@ -378,3 +378,29 @@ def test_detect_and_evaluate_on_a_dataset_with_a_camera_per_image(workspace, cam
     metrics = evaluate.main(["--checkpoint", str(workspace / "multitask-omni.pt"), "--data", str(workspace / "two-cams"),
                              "--no-record", "--out", str(workspace / "eval-two-cams")])
     assert metrics["images"] == 3
+
+
+def test_detect_writes_coco_results_pictures_and_a_video(workspace, cam):
+    """The COCO results file holds every detection line's outline as segmentation and bbox, and the
+    world position; --save-images and --save-video draw the frames."""
+    out = workspace / "out-coco"
+    run_detect("--checkpoint", workspace / "multitask-omni.pt", "--input", workspace / "frames", "--calibration",
+               workspace / "calibration.yaml", "--out", out, "--no-record", "--save-images", "--save-video", "--device", "auto")
+    lines = [json.loads(x) for x in (out / "detections.jsonl").read_text().splitlines()]
+    coco = json.loads((out / "detections.coco.json").read_text())
+    dets = [d for ln in lines for d in ln["detections"]]
+    assert [im["id"] for im in coco["images"]] == [ln["frame"] for ln in lines] and len(coco["annotations"]) == len(dets)
+    for a, d in zip(coco["annotations"], dets):
+        outline = np.asarray(d["outline"])
+        assert a["segmentation"][0] == pytest.approx(outline.reshape(-1).tolist(), abs=0.01)
+        assert a["bbox"][:2] == pytest.approx(outline.min(0).tolist(), abs=0.01)
+        assert a["world"]["x"] == d["x"] and a["category_id"] == 1 and a["score"] == d["score"]
+    assert len(list((out / "frames").glob("*.jpg"))) == 3
+    capture = cv2.VideoCapture(str(out / "detections.mp4"))
+    assert capture.isOpened() and int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) == 3
+    capture.release()
+
+
+def test_read_frames_refuses_a_camera_that_is_not_there():
+    with pytest.raises(FrameError, match="could not read a frame from this camera or stream"):
+        read_frames("97")

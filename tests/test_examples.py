@@ -64,3 +64,18 @@ def test_example_trains_and_its_checkpoint_evaluates_and_detects(trained, name):
     assert metrics["images"] == 1 and metrics["train_steps"] == 96
     finish(detect)
     assert json.loads((base / f"detect-{name}" / "metrics.json").read_text())["frames"] == 1
+
+
+def test_the_omnidrl_command_runs_the_recipes(tmp_path, write_tiny_dataset):
+    """``omnidrl <subcommand>`` (``[project.scripts]``) is the recipe of that job with the same options."""
+    data = write_tiny_dataset(tmp_path / "tiny")
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    run = lambda *args: subprocess.run([sys.executable, "-m", "omnidrl", *map(str, args)], capture_output=True, text=True,  # noqa: E731
+                                       cwd=tmp_path, env=env, timeout=TIMEOUT)
+    res = run("--help")
+    assert res.returncode == 0 and "train, ddqn, caicedo, evaluate, detect, make-dataset" in res.stdout
+    res = run("evaluate", "--policy", "oracle", "--preset", "smoke", "--data", data, "--no-record", "--out", tmp_path / "oracle")
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert json.loads((tmp_path / "oracle" / "metrics.json").read_text())["correct_pct"] == 100.0
+    res = run("nope")
+    assert res.returncode != 0 and "unknown subcommand 'nope'" in res.stderr

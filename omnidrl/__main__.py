@@ -1,0 +1,43 @@
+"""The ``omnidrl`` command: ``omnidrl train|ddqn|caicedo|evaluate|detect|make-dataset [options]``.
+
+Each subcommand runs the recipe of the same job (``recipes/multitask_ddqn.py`` for ``train``, and so
+on) with the options given; ``omnidrl <subcommand> --help`` shows them. The recipes are part of
+the project's checkout (an editable install, ``pip install -e .``), not of the package itself.
+"""
+
+from __future__ import annotations
+
+import runpy
+import sys
+from pathlib import Path
+
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
+COMMANDS = {
+    "train": "multitask_ddqn.py",
+    "ddqn": "ddqn.py",
+    "caicedo": "caicedo.py",
+    "evaluate": "evaluate.py",
+    "detect": "detect.py",
+    "make-dataset": "make_dataset.py",
+}
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
+        known = ", ".join(COMMANDS)
+        message = __doc__.split("\n")[0] + f"\n\nsubcommands: {known}"
+        if argv and argv[0] not in ("-h", "--help"):
+            sys.exit(f"error: unknown subcommand {argv[0]!r} (choose one of {known})")
+        print(message)
+        return
+    script = RECIPES / COMMANDS[argv[0]]
+    if not script.is_file():
+        sys.exit(f"error: {script} not found: the recipes come with the project's checkout (pip install -e . from it)")
+    sys.argv = [f"omnidrl {argv[0]}", *argv[1:]]
+    sys.path.insert(0, str(RECIPES))
+    runpy.run_path(str(script), run_name="__main__")
+
+
+if __name__ == "__main__":
+    main()
