@@ -2,6 +2,13 @@
 
     python bench/speed.py --checkpoint logs/paper/ours-s0/checkpoint.pt     # about 10 minutes on 1 core
     python bench/speed.py --quick                                           # a check that it runs
+    python bench/speed.py --checkpoint catadioptric --detect-only --images 24  # detection speed and its overhead
+
+0. **Detection** as ``recipes/detect.py`` runs it (the shipped agent by name, or a checkpoint):
+   frames/s, network evaluations per frame, the time spent inside the networks' own forward
+   passes for those evaluations and the overhead ratio (the search's time over that), with the
+   rectified crop's sampling positions interpolated from a 22 × 22 projected lattice (the
+   detector's default) and projected at every pixel (as in training).
 
 On the same freshly rendered scenes (one person each, ``synthetic_camera`` of each size):
 
@@ -68,7 +75,10 @@ def load_agent(checkpoint: Path | None):
     from omnidrl.agent import checkpoint_config
     from omnidrl.checkpoint import load_checkpoint
     from omnidrl.config import get_preset
+    from omnidrl.pretrained import PRETRAINED, pretrained_path
 
+    if checkpoint is not None and str(checkpoint) in PRETRAINED and not checkpoint.exists():
+        checkpoint = pretrained_path(str(checkpoint))
     if checkpoint is not None and checkpoint.is_file():
         return checkpoint_config(load_checkpoint(checkpoint), checkpoint), checkpoint, str(checkpoint)
     return get_preset("quick"), None, "untrained multi-task network"
@@ -86,6 +96,47 @@ def agent_rate(scenes: Scenes, preset, checkpoint, num_envs: int = 64) -> dict:
     with torch.no_grad():
         m, _ = evaluate(env, agent.actor, agent.scorer(), progress=False)
     return {"detections_per_s": m["detections_per_s"], "net_evals": m["net_evals_per_image"], "correct_pct": m["correct_pct"]}, env, agent.network
+
+
+class Timed:
+    """A callable's wrapper that adds the seconds spent inside it to ``self.seconds``."""
+
+    def __init__(self, fn) -> None:
+        self.fn, self.seconds = fn, 0.0
+
+    def __call__(self, *args, **kwargs):
+        start = time.perf_counter()
+        try:
+            return self.fn(*args, **kwargs)
+        finally:
+            self.seconds += time.perf_counter() - start
+
+
+def detection_rate(scenes: Scenes, checkpoint, crop_grid: int, batch: int = 8) -> dict:
+    """``recipes/detect.py``'s search (:class:`omnidrl.detect.Detector`, its defaults) over the scenes: frames/s,
+    network evaluations per frame, and the overhead: the search's time over the time spent inside the networks'
+    own forward passes (the Q-network and the classifier) for the same evaluations."""
+    from omnidrl.detect import Detector
+    from omnidrl.evaluation import multi_person_metrics
+    from omnidrl.geometry import box_iou
+
+    detector = Detector.from_checkpoint(checkpoint, scenes.camera, crop_grid=crop_grid, num_envs=min(64, 6 * batch))
+    detector.detect(scenes.images[:1])  # warm-up
+    detector.policy, detector.scorer = Timed(detector.policy), Timed(detector.scorer) if detector.scorer else None
+    detector.net_evals = 0
+    results, start = [], time.perf_counter()
+    for i in range(0, len(scenes), batch):
+        for dets in detector.detect(scenes.images[i : i + batch]):
+            results.append((torch.tensor([d.box for d in dets], dtype=torch.float64).reshape(-1, 5),
+                            torch.tensor([d.score for d in dets], dtype=torch.float64)))
+    total = time.perf_counter() - start
+    network = detector.policy.seconds + (detector.scorer.seconds if detector.scorer else 0.0)
+    cam = scenes.camera.to("cpu", torch.float64)
+    truth = [scenes.gt[k][scenes.valid[k]].to(torch.float64) for k in range(len(scenes))]
+    m = multi_person_metrics(results, truth, lambda a, b: box_iou(cam, a, b))
+    return {"frames_per_s": len(scenes) / total, "net_evals_per_frame": detector.net_evals / len(scenes),
+            "network_ms_per_frame": 1e3 * network / len(scenes), "ms_per_frame": 1e3 * total / len(scenes),
+            "overhead": total / max(network, 1e-9), "recall": m["recall"], "ap50": m["ap50"]}
 
 
 def env_rate(scenes: Scenes, preset, num_envs: int, steps: int) -> float:
@@ -154,6 +205,7 @@ def main(argv=None) -> dict:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", type=Path, default=REPO / "logs" / "speed")
     p.add_argument("--quick", action="store_true", help="3 scenes, sizes 480 and 640, batches 16 and 64")
+    p.add_argument("--detect-only", action="store_true", help="only the detection table (0.)")
     args = p.parse_args(argv)
     if args.quick:
         args.images, args.sizes, args.batches, args.env_steps, args.exhaustive_images = 3, [480, 640], [16, 64], 5, 1
@@ -162,8 +214,27 @@ def main(argv=None) -> dict:
     result: dict = {"agent": agent_name, "threads": args.threads, "machine": platform.platform(), "torch": torch.__version__,
                     "images_per_size": args.images, "crop_size": preset.env.crop_size}
 
-    # 1. every method at 640
+    # 0. detection as recipes/detect.py runs it, with the projected crop lattice (its default) and every pixel projected
     scenes = {640: Scenes(640, args.images)}
+    text = []
+    if weights is not None:
+        detection = {g: detection_rate(scenes[640], weights, g) for g in (22, 0)}
+        result["detection_640"] = detection
+        rows = [[f"{g} × {g}" if g else "every pixel", f"{d['frames_per_s']:.2f}", f"{d['ms_per_frame']:.0f}", f"{d['net_evals_per_frame']:.0f}",
+                 f"{d['network_ms_per_frame']:.0f}", f"{d['overhead']:.2f}×", f"{d['recall']:.3f}", f"{d['ap50']:.3f}"]
+                for g, d in detection.items()]
+        text += ["**Detection (`recipes/detect.py`'s search, batches of 8 frames), 640×640**", "",
+                 md_table(["crop lattice projected", "frames/s", "ms / frame", "network evaluations / frame", "network ms / frame",
+                           "overhead (search / network)", "recall", "AP50"], rows), ""]
+    if args.detect_only:
+        md = "\n".join(text + [f"Agent: {agent_name}; {args.images} scenes; torch threads {args.threads}; {result['machine']}."])
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "speed-detect.md").write_text(md + "\n")
+        (args.out / "speed-detect.json").write_text(json.dumps(result, indent=2))
+        print(md)
+        return result
+
+    # 1. every method at 640
     agent, env, net = agent_rate(scenes[640], preset, weights)
     methods = {"agent (multi-task, test protocol)": agent}
     for mode, label in (("distorted", "HOG on the distorted image"), ("panorama", "HOG on the unwarped panorama")):
@@ -173,7 +244,7 @@ def main(argv=None) -> dict:
     result["unwarp_ms_640"] = unwarp_ms(scenes[640])
     rows = [[name, f"{m['detections_per_s']:.2f}", f"{m['net_evals']:.0f}", f"{m['unwarp_ms']:.1f}" if "unwarp_ms" in m else "–"]
             for name, m in methods.items()]
-    text = ["**Methods, 640×640**", "", md_table(["method", "detections/s", "evaluations / detection (network or HOG windows)", "unwarp ms"], rows),
+    text += ["**Methods, 640×640**", "", md_table(["method", "detections/s", "evaluations / detection (network or HOG windows)", "unwarp ms"], rows),
             "", f"Unwarping alone (`Unwarper`, 1024×256 panorama, OpenCV remap): {result['unwarp_ms_640']:.1f} ms per 640×640 image; "
             "the HOG panorama row unwarps to its own 2048-pixel-wide square-pixel panorama (its unwarp ms)."]
 

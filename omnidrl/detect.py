@@ -15,8 +15,10 @@
    (:func:`omnidrl.geometry.box_iou`, the paper's IoU of projected regions) with an
    already kept detection exceeds ``merge_iou`` is a duplicate and dropped.
 5. **Inhibition of return.** The region of every new detection is blacked out and steps 1–4
-   run again (``rounds`` in all), looking for people the first round missed; a round that
-   adds nothing ends the search early.
+   run again on the frames where the round found someone new (a detection scoring at least
+   ``select_threshold``), looking for the people it missed: a frame's search goes on while it
+   finds people, so there is no cap on people per frame, only the budget ``rounds`` (at most
+   that many rounds).
 
 All frames of a batch are searched at once, in one batched environment. A detection holds
 the world box ``(ρ, β, z, w, h)`` (see :mod:`omnidrl.geometry`), the floor position
@@ -41,7 +43,7 @@ from torch import Tensor
 
 from .envs import OmniDetectionEnv
 from .evaluation import run_pairs, score_starts
-from .geometry import box_iou, box_mask, box_outline
+from .geometry import box_iou, box_mask_windowed, box_outline
 
 __all__ = ["Detection", "Detector", "read_frames", "resolve_device", "coco_results", "draw_detections", "IMAGE_SUFFIXES",
            "VIDEO_SUFFIXES", "FrameError"]
@@ -110,9 +112,16 @@ class Detector:
             was trained with (crop_size, crop_mode, history_length, box_features, max_steps).
         select_threshold: a start runs when its score is at least this.
         merge_iou: proposals overlapping a kept detection by more than this are duplicates.
-        rounds: searches per frame (with inhibition of return between them), >= 1.
+        rounds: the most searches per frame (with inhibition of return between them), >= 1; a
+            frame is searched again only while its last round found someone new.
         min_score: proposals scoring below this are dropped.
         num_envs: environment slots (runs searched at once).
+        crop_grid: rectified crops are sampled at positions interpolated from a ``crop_grid``
+            × ``crop_grid`` lattice projected through the camera (see
+            :class:`~omnidrl.envs.OmniDetectionEnv`; 0: every pixel projected, as in training).
+        skip_idle: slots without a run left are neither cropped nor given to the policy
+            (:func:`~omnidrl.evaluation.run_pairs`); a policy that reads the env's whole
+            batch (the greedy IoU oracle) needs False.
     """
 
     def __init__(
@@ -124,9 +133,11 @@ class Detector:
         env_options: dict | None = None,
         select_threshold: float = 0.5,
         merge_iou: float = 0.3,
-        rounds: int = 2,
+        rounds: int = 8,
         min_score: float = 0.0,
         num_envs: int = 64,
+        crop_grid: int = 22,
+        skip_idle: bool = True,
         device: str | torch.device = "cpu",
     ) -> None:
         if int(rounds) != rounds or rounds < 1:
@@ -145,6 +156,10 @@ class Detector:
         self.rounds = int(rounds)
         self.min_score = float(min_score)
         self.num_envs = int(num_envs)
+        if int(crop_grid) != crop_grid or crop_grid < 0 or crop_grid == 1:
+            raise ValueError(f"crop_grid must be 0 (every pixel) or an integer >= 2, got {crop_grid!r}")
+        self.crop_grid = int(crop_grid)
+        self.skip_idle = bool(skip_idle)
         self.device = torch.device(device)
         self._iou_camera = camera.to("cpu", torch.float64)
         self.net_evals = 0  # policy and classifier forward passes (per crop) so far
@@ -181,7 +196,7 @@ class Detector:
         b = frames.shape[0]
         return OmniDetectionEnv(
             self.camera, frames, torch.zeros(b, 1, 5), torch.zeros(b, 1, dtype=torch.bool), mode="eval",
-            num_envs=self.num_envs, device=self.device, **self.env_options,
+            num_envs=self.num_envs, device=self.device, crop_grid=self.crop_grid, share_images=True, **self.env_options,
         )
 
     def _pairs(self, scores: Tensor, first_round: bool) -> Tensor:
@@ -222,22 +237,25 @@ class Detector:
         b = frames.shape[0]
         found: list[list[Detection]] = [[] for _ in range(b)]
         kept_boxes: list[list[Tensor]] = [[] for _ in range(b)]
+        active = torch.ones(b, dtype=torch.bool)  # frames still searched: the last round found someone new there
         for r in range(self.rounds):
+            live = active.nonzero().flatten()
             env = self._env(frames)
-            scores = score_starts(env, self.scorer, b)
+            scores = score_starts(env, self.scorer, images=live)
             if self.scorer is not None:
-                self.net_evals += b * env.num_starts
+                self.net_evals += live.numel() * env.num_starts
             pairs = self._pairs(scores, first_round=r == 0)
             if pairs.numel() == 0:
                 break
-            res = run_pairs(env, self.policy, pairs)
+            pairs[:, 0] = live[pairs[:, 0]]  # rows of the live frames -> frame indices
+            res = run_pairs(env, self.policy, pairs, skip_idle=self.skip_idle)
             self.net_evals += int(res["steps"].sum())
             hit = res["triggered"]
             if not hit.any():
                 break
             boxes, images = res["box"][hit], pairs[hit, 0]
             score = self._proposal_scores(env, boxes, images, res["confidence"][hit])
-            new_any = False
+            active = torch.zeros(b, dtype=torch.bool)
             for i in torch.argsort(-score, stable=True).tolist():
                 s = float(score[i])
                 if s < self.min_score:
@@ -250,11 +268,11 @@ class Detector:
                 kept_boxes[img].append(box)
                 outline = box_outline(self._iou_camera, box[None])[0].numpy()
                 found[img].append(Detection(tuple(float(v) for v in box), s, np.concatenate((outline, outline[:1])), r))
-                new_any = True
+                active[img] |= s >= self.select_threshold  # someone new, as sure as a start must be to be searched
                 if r + 1 < self.rounds:  # inhibition of return: the next round does not see this person
-                    mask = box_mask(self._iou_camera, box).to(frames.device)
+                    mask = box_mask_windowed(self._iou_camera, box).to(frames.device)
                     frames[img][:, mask] = 0
-            if not new_any:
+            if not active.any():
                 break
         for dets in found:
             dets.sort(key=lambda d: -d.score)

@@ -65,13 +65,18 @@ class RunRecords:
     confidence: Tensor
 
 
-def score_starts(env: BoxSearchEnv, scorer: Callable[[TensorDictBase], Tensor] | None, num_images: int | None = None) -> Tensor:
-    """Scores (M, K) of every image's K start boxes; ``scorer`` maps a reset TensorDict to (N,) scores."""
-    m = env.data_images.shape[0] if num_images is None else num_images
-    k = env.num_starts
+def score_starts(env: BoxSearchEnv, scorer: Callable[[TensorDictBase], Tensor] | None, num_images: int | None = None,
+                 images: Tensor | None = None) -> Tensor:
+    """Scores (M, K) of every image's K start boxes; ``scorer`` maps a reset TensorDict to (N,) scores.
+
+    ``images`` (M,): score only these dataset images (default: the first ``num_images``, or all).
+    """
+    if images is None:
+        images = torch.arange(env.data_images.shape[0] if num_images is None else num_images)
+    m, k = images.numel(), env.num_starts
     if scorer is None:
         return torch.zeros(m, k)
-    img, start = torch.meshgrid(torch.arange(m), torch.arange(k), indexing="ij")
+    img, start = torch.meshgrid(images.cpu(), torch.arange(k), indexing="ij")
     pairs = torch.stack((img.reshape(-1), start.reshape(-1)), -1)
     env.set_eval_pairs(pairs)
     scores = torch.empty(pairs.shape[0])
@@ -111,11 +116,16 @@ def run_pairs(
     pairs: Tensor,
     progress: bool = False,
     on_step: Callable[[BoxSearchEnv, TensorDictBase], None] | None = None,
+    skip_idle: bool = False,
 ) -> dict[str, Tensor]:
     """Run ``policy`` from each (image, start) pair (R, 2) until trigger or truncation.
 
     ``on_step(env, td)`` is called after every step, before finished slots are reset
-    (e.g. :meth:`omnidrl.logging.RerunLogger.log_env_step`).
+    (e.g. :meth:`omnidrl.logging.RerunLogger.log_env_step`). With ``skip_idle``, slots
+    holding no run (fewer runs left than slots) are neither cropped nor given to the policy
+    (they take a move that nobody reads): the same results for a fraction of the work once
+    most runs are done, as the detector uses. Off by default, so the test protocol runs
+    every slot as it always has (the network's batch size can change its last bits).
 
     Returns per-run tensors (R, …): ``triggered``, ``steps``, ``iou``, ``box``, ``target_box``,
     ``confidence``. Slots that finish are reset to the next pair, so all env slots stay busy.
@@ -136,10 +146,25 @@ def run_pairs(
     next_run = n
     done_runs = 0
     bar = tqdm(total=r, desc="evaluating", unit="run", disable=not progress, leave=False)
+    if skip_idle:
+        env.idle = slot_run >= r
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.reset()
         while done_runs < r:
-            td = policy(td)
+            busy = slot_run < r
+            if skip_idle and not bool(busy.all()):
+                rows = busy.nonzero().flatten().to(td.device)
+                acted = policy(td[rows])
+                chosen = torch.zeros(n, acted.get("action").shape[-1], dtype=acted.get("action").dtype, device=td.device)
+                chosen[:, 0] = 1  # the idle slots' move, never read
+                chosen[rows] = acted.get("action")
+                td.set("action", chosen)
+                if "action_value" in acted.keys():
+                    full = torch.zeros(n, *acted.get("action_value").shape[1:], dtype=acted.get("action_value").dtype, device=td.device)
+                    full[rows] = acted.get("action_value")
+                    td.set("action_value", full)
+            else:
+                td = policy(td)
             action = td.get("action").argmax(-1).cpu()
             value = td.get("action_value", None)
             td = env.step(td)
@@ -165,9 +190,12 @@ def run_pairs(
                 # reset finished slots; they pick up the next pairs in order
                 slot_run[done] = torch.arange(next_run, next_run + int(done.sum()))
                 next_run += int(done.sum())
+                if skip_idle:
+                    env.idle = slot_run >= r
                 td.set("_reset", done.reshape(n, 1).to(env.device))
                 td = env.reset(td)
     bar.close()
+    env.idle = None
     return out
 
 

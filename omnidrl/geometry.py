@@ -38,6 +38,7 @@ __all__ = [
     "box_outline",
     "box_image_bounds",
     "ray_hits_box",
+    "box_mask_windowed",
     "box_mask",
     "box_iou",
     "box_area",
@@ -187,6 +188,24 @@ def box_mask(camera: UnifiedCamera, box: Tensor) -> Tensor:
     origin = camera.center.to(box.dtype)
     b = box[..., None, None, :]
     return ray_hits_box(origin, rays, b) & valid
+
+
+def box_mask_windowed(camera: UnifiedCamera, box: Tensor, margin: int = 2) -> Tensor:
+    """:func:`box_mask` of one box ``(5,)``, ``(height, width)``, testing only the pixels of the
+    rectangle enclosing its outline (:func:`box_image_bounds`) grown by ``margin``: a person's
+    region is a few thousand of a frame's pixels, so this is what the detector's inhibition
+    of return uses."""
+    check_boxes(box)
+    if box.shape != (5,):
+        raise ValueError(f"box must be one box (5,), got {tuple(box.shape)}")
+    rays, valid = camera.pixel_rays()
+    u0, v0, u1, v1 = box_image_bounds(camera, box).tolist()
+    u0, v0 = max(int(math.floor(u0)) - margin, 0), max(int(math.floor(v0)) - margin, 0)
+    u1, v1 = min(int(math.ceil(u1)) + margin + 1, camera.width), min(int(math.ceil(v1)) + margin + 1, camera.height)
+    mask = torch.zeros(camera.height, camera.width, dtype=torch.bool, device=valid.device)
+    window = rays[v0:v1, u0:u1].to(box.dtype)
+    mask[v0:v1, u0:u1] = ray_hits_box(camera.center.to(box.dtype), window, box) & valid[v0:v1, u0:u1]
+    return mask
 
 
 def _surface_cells(camera: UnifiedCamera, box: Tensor, cells: int) -> tuple[Tensor, Tensor]:

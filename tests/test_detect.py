@@ -151,7 +151,7 @@ def test_detector_finds_several_people_with_an_oracle_policy(cam):
     truth = [PEOPLE, PEOPLE[1:2], []]
     policy = OracleOnTruth(cam, truth)
     # the oracle's trigger value is its IoU, and the score without a classifier its logistic: keep IoU >= 0.5
-    det = policy.bind(Detector(cam, policy, None, env_options={"crop_size": 16}, merge_iou=0.3, rounds=2, num_envs=18,
+    det = policy.bind(Detector(cam, policy, None, env_options={"crop_size": 16}, merge_iou=0.3, rounds=2, num_envs=18, skip_idle=False,
                                min_score=1 / (1 + math.exp(-0.5))))
     frames = torch.stack([painted(cam, p) for p in truth])
     found = det.detect(frames)

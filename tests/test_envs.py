@@ -785,3 +785,54 @@ def test_an_env_with_a_camera_per_image_matches_one_env_per_camera(cam):
         both.camera
     with pytest.raises(ValueError, match="camera_index"):
         OmniDetectionEnv([cam, fisheye], images, gt, valid, camera_index=torch.tensor([0, 2, 1]), **options)
+
+
+def test_linear_interpolation_matrix_is_torchs_bilinear_resize():
+    from omnidrl.envs.omni import linear_interpolation_matrix
+
+    x = torch.randn(2, 3, 7, 5, dtype=F64)
+    w_rows, w_cols = linear_interpolation_matrix(7, 19), linear_interpolation_matrix(5, 12)
+    ours = torch.einsum("ig,ncgh,jh->ncij", w_rows, x, w_cols)
+    theirs = torch.nn.functional.interpolate(x, size=(19, 12), mode="bilinear", align_corners=True)
+    torch.testing.assert_close(ours, theirs)
+    assert torch.allclose(w_rows.sum(1), torch.ones(19, dtype=F64))
+
+
+@pytest.mark.parametrize("context", [0.0, 0.1])
+def test_rectified_crops_from_a_projected_lattice_match_the_exact_ones(context):
+    """The crop from a 22 x 22 lattice of projections, interpolated, lies within a small fraction of a grey
+    level of the crop projecting every pixel (a rendered 640-pixel scene: edges, textures and a person)."""
+    from omnidrl.data.render import RenderConfig, SceneRenderer, synthetic_camera
+
+    camera = synthetic_camera(640)
+    scene = SceneRenderer(camera, RenderConfig()).render(7)
+    person = torch.tensor([scene.people[0].box])
+    boxes = torch.cat([person, torch.tensor([[1.0, 0.3, 0.0, 1.8, 2.0], [3.5, -2.0, 0.0, 0.5, 1.6]])]).float()
+    crops = {}
+    for g in (0, 22):
+        env = OmniDetectionEnv(camera, scene.image[None], torch.zeros(1, 1, 5), torch.zeros(1, 1, dtype=torch.bool),
+                               crop_size=84, crop_mode="rectified", crop_context=context, crop_grid=g, num_envs=3)
+        frames = env.data_images.to(torch.float32)
+        crops[g] = env.crop(boxes, frames, torch.zeros(3, dtype=torch.long), torch.zeros(3, dtype=torch.long))[0]
+    diff = (crops[22] - crops[0]).abs()
+    assert float(crops[0].std()) > 10  # the crops hold detail to get wrong
+    assert float(diff.mean()) < 0.5 and float(diff.quantile(0.99)) < 6
+
+
+def test_crop_grid_is_checked(cam):
+    img = torch.zeros(1, 3, SIZE, SIZE, dtype=torch.uint8)
+    for bad in (1, -2, 2.5):
+        with pytest.raises(ValueError, match="crop_grid must be 0"):
+            OmniDetectionEnv(cam, img, torch.zeros(1, 1, 5), torch.zeros(1, 1, dtype=torch.bool), crop_grid=bad)
+
+
+def test_frames_without_people_skip_the_overlaps_and_observe_the_same(cam):
+    """With no person in any image (detection), the env's targets are what the overlaps would give."""
+    img = paint(cam, [PERSON], [RED])[None]
+    env = OmniDetectionEnv(cam, img, torch.zeros(1, 1, 5), torch.zeros(1, 1, dtype=torch.bool), num_envs=4, mode="eval")
+    env.reset()
+    slots = torch.arange(4)
+    shortcut = env._target(env.box, slots)
+    full = env._target_from(*env.pairwise_overlap(env.box, slots), slots)
+    for a, b in zip(shortcut, full):
+        assert a.dtype == b.dtype and torch.equal(a, b)

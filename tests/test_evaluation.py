@@ -113,8 +113,9 @@ def eval_env(cam, num_envs, **kwargs):
     for i, box in enumerate(PEOPLE):
         images[i, 0][box_mask(cam, torch.tensor(box, dtype=F64))] = 220
     gt = torch.tensor(PEOPLE)[:, None, :]
+    kwargs.setdefault("crop_size", 24)
     return OmniDetectionEnv(cam, images, gt, torch.ones(len(PEOPLE), 1, dtype=torch.bool), num_envs=num_envs,
-                            crop_size=24, mode="eval", **kwargs)
+                            mode="eval", **kwargs)
 
 
 class TriggerAfterStartIndex(TensorDictModuleBase):
@@ -194,3 +195,31 @@ def test_format_paper_table():
     assert lines[0] == "| method | avg steps | avg IoU | correct % | training steps |"
     assert lines[2] == "| ours | 21.39 | 0.718 | 86.5 | 9.36e+05 |"
     assert lines[3] == "| baseline | 28.46 | – | 77.2 | – |"
+
+
+@pytest.mark.parametrize("num_envs", [4, 32])
+def test_run_pairs_skipping_idle_slots_gives_the_same_runs(cam, num_envs):
+    """Idle slots (no run left for them) are neither cropped nor given to the policy, yet every run's result is the
+    one of the plain loop: here with a bookkeeping policy and with an untrained network reading the crops."""
+    from omnidrl.agent import Agent, extra_dim
+    from omnidrl.modules import MultiTaskNet
+
+    pairs = torch.tensor([[i, k] for i in range(3) for k in range(6)])[torch.randperm(18, generator=torch.Generator().manual_seed(1))]
+    plain = run_pairs(eval_env(cam, num_envs), TriggerAfterStartIndex(), pairs)
+    env = eval_env(cam, num_envs)
+    seen = []
+    skipping = run_pairs(env, TriggerAfterStartIndex(), pairs, on_step=lambda e, td: seen.append(td["next", "pixels"].clone()),
+                         skip_idle=True)
+    for key in plain:
+        torch.testing.assert_close(skipping[key], plain[key], equal_nan=True)
+    if num_envs == 32:  # 18 runs in 32 slots: the 14 spare slots' crops were never computed
+        assert (seen[0][18:] == 0).all() and (seen[0][:18] > 0).any()
+    assert env.idle is None
+    torch.manual_seed(0)
+    net_env = lambda: eval_env(cam, num_envs, history_length=2, crop_size=36)  # noqa: E731
+    probe = net_env()
+    actor = Agent(MultiTaskNet(36, extra_dim(probe)), probe).eval().actor
+    a = run_pairs(net_env(), actor, pairs)
+    b = run_pairs(net_env(), actor, pairs, skip_idle=True)
+    assert torch.equal(a["steps"], b["steps"]) and torch.equal(a["triggered"], b["triggered"])
+    torch.testing.assert_close(a["box"], b["box"])

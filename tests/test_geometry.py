@@ -389,3 +389,22 @@ def test_other_bad_input_raises(small_cam):
         cylindrical_to_cartesian(torch.ones(2, dtype=F64))
     with pytest.raises(ValueError, match="xyz must have shape"):
         cartesian_to_cylindrical(torch.ones(5, dtype=F64))
+
+
+def test_windowed_box_mask_is_the_full_mask():
+    """The detector's inhibition mask, computed in the outline's enclosing rectangle, is box_mask's: for boxes near
+    and far, wide and narrow, at the image border and straddling the view's limits."""
+    from omnidrl.data.render import synthetic_camera
+    from omnidrl.geometry import box_mask, box_mask_windowed
+
+    camera = synthetic_camera(320)
+    gen = torch.Generator().manual_seed(3)
+    boxes = torch.cat([
+        torch.tensor([[0.3, 0.0, 0.0, 0.3, 1.8], [0.5, 2.0, 0.0, 1.5, 2.5], [7.5, -1.0, 0.0, 0.6, 1.7], [2.0, 3.1, 0.0, 2.9, 0.4]]),
+        torch.stack([0.4 + 6 * torch.rand(40, generator=gen), (2 * torch.rand(40, generator=gen) - 1) * math.pi, torch.zeros(40),
+                     0.2 + 2 * torch.rand(40, generator=gen), 0.4 + 2 * torch.rand(40, generator=gen)], -1),
+    ]).to(torch.float64)
+    for box in boxes:
+        full = box_mask(camera, box)
+        assert torch.equal(box_mask_windowed(camera, box), full), box
+    assert sum(int(box_mask(camera, b).sum()) > 0 for b in boxes) >= 40

@@ -328,7 +328,7 @@ class RenderConfig:
         sizes = (size,) if not isinstance(size, (tuple, list)) else tuple(size)
         if len(sizes) not in (1, 2) or not all(isinstance(s, numbers.Integral) and not isinstance(s, bool) and s >= 16 for s in sizes):
             raise ValueError(f"RenderConfig.image_size must be an integer >= 16 or a (width, height) pair of them, got {size!r}")
-        _check_pair("num_people", self.num_people, 0, 12, integer=True)
+        _check_pair("num_people", self.num_people, 0, 24, integer=True)
         _check_pair("person_rho", self.person_rho, 0.5, 5.0)
         _check_pair("person_height", self.person_height, 1.0, 2.2)
         _check_scalar("walking_fraction", self.walking_fraction, 0.0, 1.0)

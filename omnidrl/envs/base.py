@@ -105,6 +105,10 @@ class BoxSearchEnv(EnvBase):
         no_undo: forbid reversing the last move (see the module docstring).
         crop_backend: how crops are resampled: ``"kornia"`` (kornia's ``remap``) or
             ``"torch"`` (``grid_sample``); the two give the same numbers (see :func:`sample_grid`).
+        share_images: crop every slot from one float copy of its dataset image instead of a
+            copy per slot made at each reset (the same crops; for a few images, as a detector
+            searches, the resets then cost nothing). Not with ``continue_after_trigger``, whose
+            inhibition of return changes a slot's own copy.
         device, seed: where tensors live; the seed of the env's own generator.
     """
 
@@ -132,6 +136,7 @@ class BoxSearchEnv(EnvBase):
         continue_after_trigger: bool = False,
         no_undo: bool = False,
         crop_backend: str = "kornia",
+        share_images: bool = False,
         positive_start_prob: float = 0.75,
         positive_start_coverage: float = 0.3,
         device: torch.device | str = "cpu",
@@ -195,9 +200,18 @@ class BoxSearchEnv(EnvBase):
         self.found = torch.zeros(n, p, dtype=torch.bool, device=dev)
         self.last_move = torch.full((n,), -1, dtype=torch.long, device=dev)  # the last move applied (-1: none yet)
         self._inverse = torch.tensor(self.inverse_actions, dtype=torch.long, device=dev)
-        self._images = torch.zeros(n, 3, h, w, dtype=torch.uint8, device=dev)
-        self._images_stale = torch.zeros(n, dtype=torch.bool)  # slots whose uint8 copy lags images_float
-        self.images_float = torch.zeros(n, 3, h, w, dtype=torch.float32, device=dev)
+        # every slot's image is copied in at its first reset: uninitialised until then (a 640 x 640 float image is
+        # 4.9 MB a slot, so zeroing them first would cost more than a detection batch's first round)
+        self._images = torch.empty(n, 3, h, w, dtype=torch.uint8, device=dev)
+        self._images_stale = torch.ones(n, dtype=torch.bool)  # slots whose uint8 copy lags images_float
+        if share_images and continue_after_trigger:
+            raise ValueError("share_images cannot be used with continue_after_trigger (inhibition of return edits each slot's image)")
+        self.share_images = bool(share_images)
+        self._shared_float = self.data_images.to(torch.float32) if share_images else None
+        self.images_float = torch.empty(n if not share_images else 0, 3, h, w, dtype=torch.float32, device=dev)
+        # slots whose observation nobody reads (a search with fewer runs left than slots): None or bool (N,); their
+        # crops are not computed (zeros), everything else is
+        self.idle: Tensor | None = None
         self._make_specs()
 
     @property
@@ -348,6 +362,9 @@ class BoxSearchEnv(EnvBase):
     def _target(self, box: Tensor, slots: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """IoU (n,) with, and index (n,) of, the best-overlapping unfound person of each slot,
         and the largest coverage (n,) of any unfound person."""
+        if not bool(self.data_valid.any()):  # no person anywhere (detection): what the overlaps would give, unmeasured
+            zeros = torch.zeros(box.shape[0], device=box.device)
+            return zeros, torch.zeros(box.shape[0], dtype=torch.long, device=box.device), zeros.clone()
         return self._target_from(*self.pairwise_overlap(box, slots), slots)
 
     def _target_from(self, iou: Tensor, coverage: Tensor, slots: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -397,7 +414,20 @@ class BoxSearchEnv(EnvBase):
         every = slots is None
         idx_slots = torch.arange(self.num_envs, device=self.device) if every else slots
         box = self.box if every else self.box[slots]
-        crops, bounds = self.crop(box, self.images_float, None if every else slots, self.image_index[idx_slots])
+        idle = None if self.idle is None else self.idle.to(self.device)[idx_slots]
+        if idle is not None and idle.any():
+            busy = (~idle).nonzero().flatten()
+            crops = self.images_float.new_zeros(idx_slots.numel(), 3, self.crop_size, self.crop_size)
+            bounds = torch.zeros(idx_slots.numel(), 4, device=self.device)
+            if busy.numel():
+                rows = idx_slots[busy]
+                source, index = (self._shared_float, self.image_index[rows]) if self.share_images else (self.images_float, rows)
+                part, part_bounds = self.crop(box[busy], source, index, self.image_index[rows])
+                crops[busy], bounds[busy] = part, part_bounds.to(bounds.dtype)
+        elif self.share_images:
+            crops, bounds = self.crop(box, self._shared_float, self.image_index[idx_slots], self.image_index[idx_slots])
+        else:
+            crops, bounds = self.crop(box, self.images_float, None if every else slots, self.image_index[idx_slots])
         if target is None:
             target = self._target(box, idx_slots)
         iou, idx, coverage = target
@@ -440,8 +470,9 @@ class BoxSearchEnv(EnvBase):
             idx = pairs[c, 0].to(self.device)
             self.start_index[slots] = pairs[c, 1].to(self.device)
         self.image_index[slots] = idx
-        for slot, i in zip(slots.tolist(), idx.tolist()):  # in place: far cheaper than advanced indexing
-            self.images_float[slot].copy_(self.data_images[i])
+        if not self.share_images:
+            for slot, i in zip(slots.tolist(), idx.tolist()):  # in place: far cheaper than advanced indexing
+                self.images_float[slot].copy_(self.data_images[i])
         self._images_stale[slots.cpu()] = True
         self.found[slots] = False
         self.step_count[slots] = 0

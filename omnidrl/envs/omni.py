@@ -56,6 +56,18 @@ __all__ = ["OmniDetectionEnv", "OMNI_ACTION_NAMES"]
 OMNI_ACTION_NAMES = ("rho+", "rho-", "beta+", "beta-", "w+", "w-", "h+", "h-", "trigger")
 
 
+def linear_interpolation_matrix(g: int, s: int) -> Tensor:
+    """(s, g) weights of linear interpolation from ``g`` evenly spaced samples to ``s`` (both ends shared,
+    as ``align_corners=True``): row i holds the two weights of output i's neighbours."""
+    x = torch.linspace(0, g - 1, s, dtype=torch.float64)
+    lo = x.floor().clamp(max=g - 2).long()
+    frac = x - lo
+    w = torch.zeros(s, g, dtype=torch.float64)
+    w[torch.arange(s), lo] = 1 - frac
+    w[torch.arange(s), lo + 1] += frac
+    return w
+
+
 class OmniDetectionEnv(BoxSearchEnv):
     """Batched TorchRL environment over world boxes (ρ, β, z, w, h); see the module docstring.
 
@@ -67,6 +79,11 @@ class OmniDetectionEnv(BoxSearchEnv):
             (``gt_boxes`` are world boxes (M, P, 5)).
         crop_mode: ``"enclosing"`` or ``"rectified"``.
         crop_context: context around the box in its crop, a fraction of the box's extent per side (0: none).
+        crop_grid: rectified crops only: project a ``crop_grid`` × ``crop_grid`` lattice of the box
+            through the camera and interpolate the sampling positions between them bilinearly (0:
+            project every pixel). Within one box the mapping is smooth, so 22 points a side place
+            every sample of an 84-pixel crop within a small fraction of a pixel of its exact
+            position, at a sixteenth of the projections; :class:`~omnidrl.detect.Detector` uses it.
         rho_bounds, w_bounds, h_bounds: valid ranges (metres) of ρ, w and h.
         random_rho, random_w, random_h: ranges of random training starts.
         start_rho, start_size, num_starts, start_offset: the test starts (``start_rho``: one
@@ -98,6 +115,7 @@ class OmniDetectionEnv(BoxSearchEnv):
         camera_index: Tensor | None = None,
         crop_mode: str = "enclosing",
         crop_context: float = 0.0,
+        crop_grid: int = 0,
         rho_bounds: Sequence[float] = (0.3, 8.0),
         w_bounds: Sequence[float] = (0.15, 3.0),
         h_bounds: Sequence[float] = (0.3, 3.0),
@@ -144,8 +162,11 @@ class OmniDetectionEnv(BoxSearchEnv):
         if not rings or len(start_size) != 2 or min(start_size) <= 0 or min(rings) <= 0 or not all(map(math.isfinite, rings)):
             raise ValueError(f"start_rho must be > 0 (one distance or several) and start_size a positive (w, h), "
                              f"got {start_rho}, {start_size}")
+        if int(crop_grid) != crop_grid or crop_grid < 0 or crop_grid == 1:
+            raise ValueError(f"crop_grid must be 0 (every pixel) or an integer >= 2, got {crop_grid!r}")
         self.crop_mode = crop_mode
         self.crop_context = float(crop_context)
+        self.crop_grid = int(crop_grid)
         self._gt_areas: Tensor | None = None
         self.max_angular_width = max_angular_width
         device = kwargs.get("device", "cpu")
@@ -334,7 +355,8 @@ class OmniDetectionEnv(BoxSearchEnv):
             return crop_rectangles(images, torch.stack((u0, v0, u1, v1), -1), s, slots, self.crop_backend), bounds
         # rectified: rows from the top edge down, columns from the β+ side (viewer's left) to β−
         corners = box_corners(box)  # (N, 4, 3): x1, x2, x3, x4
-        t = torch.linspace(-c, 1 + c, s, device=box.device)
+        g = self.crop_grid if 0 < self.crop_grid < s else s  # points projected per side
+        t = torch.linspace(-c, 1 + c, g, device=box.device)
         top_left, top_right = corners[:, 3], corners[:, 2]
         bottom_left, bottom_right = corners[:, 1], corners[:, 0]
         left = top_left[:, None] + t[None, :, None] * (bottom_left - top_left)[:, None]  # (N, s, 3)
@@ -349,7 +371,11 @@ class OmniDetectionEnv(BoxSearchEnv):
                 pix = torch.where(seen[..., None], pix, torch.full_like(pix, -1e4))
             return torch.stack((2 * pix[..., 0] / (cam.width - 1) - 1, 2 * pix[..., 1] / (cam.height - 1) - 1), dim=-1)
 
-        return sample_grid(images, self._per_camera(image_idx, grid), slots, self.crop_backend), bounds
+        positions = self._per_camera(image_idx, grid)  # (N, g, g, 2)
+        if g < s:  # the lattice's positions interpolated bilinearly to every pixel, as two matrix products
+            w = linear_interpolation_matrix(g, s).to(positions)
+            positions = torch.einsum("ig,nghc,jh->nijc", w, positions, w)
+        return sample_grid(images, positions, slots, self.crop_backend), bounds
 
     def normalise_box(self, box: Tensor) -> Tensor:
         norm = lambda x, b: 2 * (x - b[0]) / (b[1] - b[0]) - 1  # noqa: E731
