@@ -380,6 +380,9 @@ class Trainer:
                     if train.eval_every and self.frames - last_eval >= train.eval_every:
                         point = self.evaluator(train.eval_images)
                         self.curve.append(self._point(point))
+                        tqdm.write(f"{self.name}: frame {self.frames}, {self.updates} updates, {self.elapsed():.0f} s: "
+                                   f"{point['correct_pct']:.1f} % correct, IoU {point['avg_iou']:.3f}, "
+                                   f"{point['avg_steps']:.1f} steps on {int(point['images'])} test images", file=sys.stderr)
                         if self.logger is not None:
                             self.logger.log_eval(point, self.frames)
                         last_eval = self.frames

@@ -260,3 +260,51 @@ def test_sixteen_bit_frames_read_as_datasets_read_them(tmp_path):
     expected = torch.from_numpy((img >> 8).astype(np.uint8)[..., ::-1].copy()).permute(2, 0, 1)
     assert torch.equal(frame, expected)
     assert torch.equal(decode_image((tmp_path / "deep.png").read_bytes(), "deep.png"), expected)
+
+
+def _truncate_test_image(data: Path) -> str:
+    doc = json.loads((data / "annotations.json").read_text())
+    name = next(r["file"] for r in doc["images"] if r["split"] == "test")
+    path = data / "images" / name
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])  # the header (and so the size) intact
+    return name
+
+
+def _huge_test_box(data: Path) -> str:
+    path = data / "annotations.json"
+    doc = json.loads(path.read_text())
+    record = next(r for r in doc["images"] if r["split"] == "test")
+    record["people"][0]["box"][3] = 1e300
+    path.write_text(json.dumps(doc))
+    return "w = 1e+300"
+
+
+def _deep_json(data: Path) -> str:
+    (data / "annotations.json").write_text("[" * 100_000 + "]" * 100_000)
+    return "nested too deeply"
+
+
+@pytest.mark.parametrize("spoil", [_truncate_test_image, _huge_test_box, _deep_json], ids=["truncated", "box", "deep"])
+def test_training_refuses_bad_data_before_it_starts(spoil, tmp_path, write_tiny_dataset, capsys):
+    """A bad file anywhere in the data (the test split included, read only at the first evaluation) stops a
+    training run before it starts, in one line naming the file; no run folder is made."""
+    data = write_tiny_dataset(tmp_path / "tiny")
+    what = spoil(data)
+    out = tmp_path / "run"
+    text = exit_message(recipe("multitask_ddqn").main, *smoke(data, out), capsys=capsys)
+    first = text.strip().splitlines()[0]
+    assert first.startswith("error: --data") and str(data) in first and what in first
+    assert not out.exists()
+
+
+def test_the_default_run_folder_is_never_overwritten_either(tmp_path, write_tiny_dataset, monkeypatch, capsys):
+    data = write_tiny_dataset(tmp_path / "tiny")
+    monkeypatch.chdir(tmp_path)
+    args = ["--preset", "smoke", "--data", str(data), "--no-progress", "--set", "cls_start_crops=12"]
+    recipe("multitask_ddqn").main(args)
+    folder = tmp_path / "logs" / "multitask_ddqn-smoke-s0"
+    before = snapshot(folder)
+    assert {"checkpoint.pt", "metrics.json", "recording.rrd"} <= set(before)
+    text = exit_message(recipe("multitask_ddqn").main, *args, capsys=capsys)
+    assert "already holds a run" in text and "--resume" in text and "--overwrite" in text
+    assert snapshot(folder) == before
