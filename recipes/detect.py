@@ -1,5 +1,6 @@
 """Detect every person in omnidirectional images or video with a trained agent.
 
+    python recipes/detect.py --input frames/ --calibration calib.yaml   # the shipped agent
     python recipes/detect.py --checkpoint logs/multitask_ddqn-quick-s0/checkpoint.pt \\
         --input footage.mp4 --calibration calibration.yaml
     python recipes/detect.py --checkpoint ... --input frames/ --calibration calib_results.txt
@@ -33,6 +34,7 @@ from omnidrl.evaluation import multi_person_metrics
 from omnidrl.geometry import box_iou
 from omnidrl.logging import RerunLogger, detection_blueprint
 from omnidrl.ocam import load_camera
+from omnidrl.pretrained import DEFAULT_AGENT, PRETRAINED, resolve_checkpoint
 from omnidrl.rbox import load_rbox_annotations, score_against_rboxes
 from omnidrl.run import check_writable_folder
 from omnidrl.io import write_json
@@ -40,7 +42,8 @@ from omnidrl.io import write_json
 
 def parse_args(argv) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--checkpoint", required=True, help="checkpoint.pt of a world-box agent (multitask_ddqn.py, ddqn.py)")
+    p.add_argument("--checkpoint", default=None, help="checkpoint.pt of a world-box agent (multitask_ddqn.py, ddqn.py) or "
+                   f"the name of a shipped agent ({', '.join(sorted(PRETRAINED))}); default: the shipped {DEFAULT_AGENT!r} agent")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--input", help="an image, a folder of images, a video file, a camera (0, 1, ...) or a stream URL")
     src.add_argument("--data", help="a dataset (built-in name or folder): detect on its images and score against its people")
@@ -55,7 +58,8 @@ def parse_args(argv) -> argparse.Namespace:
     p.add_argument("--out", default=None, help="output folder (default logs/detect-<input name>-<hash of its path>)")
     p.add_argument("--overwrite", action="store_true", help="replace the results already in --out")
     p.add_argument("--batch", type=int, default=8, help="frames searched at once")
-    p.add_argument("--rounds", type=int, default=2, help="searches per frame, with inhibition of return between them")
+    p.add_argument("--rounds", type=int, default=8, help="the most searches per frame, with inhibition of return between "
+                   "them; a frame is searched again only while its last round found someone new")
     p.add_argument("--merge-iou", type=float, default=0.3, help="proposals overlapping a detection more than this are merged")
     p.add_argument("--select-threshold", type=float, default=0.5, help="classifier score a start needs to be searched")
     p.add_argument("--min-score", type=float, default=0.0, help="drop detections scoring below this")
@@ -140,6 +144,7 @@ def main(argv=None) -> dict:
     # the cameras, the frames, and (for a dataset or rotated-box annotations) the people to score against
     truth = rboxes = None
     try:
+        checkpoint = resolve_checkpoint(args.checkpoint)
         if args.data:
             cameras, frames, truth, total = dataset_frames(args.data, args.split, show)
         else:
@@ -149,7 +154,7 @@ def main(argv=None) -> dict:
             rboxes = {Path(a.file_name).name: a for a in load_rbox_annotations(args.rbox_annotations)}
         search_cameras = [c.scaled(args.scale) if args.scale != 1 else c for c in cameras]
         # one detector per camera (a dataset may have a calibration per image), all with the checkpoint's agent
-        detectors = [Detector.from_checkpoint(args.checkpoint, c, device=args.device, rounds=args.rounds,
+        detectors = [Detector.from_checkpoint(checkpoint, c, device=args.device, rounds=args.rounds,
                                               merge_iou=args.merge_iou, select_threshold=args.select_threshold,
                                               min_score=args.min_score, num_envs=min(64, 6 * args.batch))
                      for c in search_cameras]
@@ -240,7 +245,7 @@ def main(argv=None) -> dict:
     elapsed = time.perf_counter() - start
     metrics = {"frames": done, "failed_frames": failed, "detections": people, "seconds": elapsed,
                "frames_per_s": done / elapsed if elapsed else 0.0, "net_evals_per_frame": sum(d.net_evals for d in detectors) / max(done, 1),
-               "checkpoint": str(args.checkpoint), "input": args.input or f"{args.data}:{args.split}", "device": args.device,
+               "checkpoint": str(checkpoint), "input": args.input or f"{args.data}:{args.split}", "device": args.device,
                "batch": args.batch, "rounds": args.rounds, "merge_iou": args.merge_iou}
     if truth is not None and done:
         scored = multi_person_metrics(results, scored_truth, result_iou, iou_threshold=0.5)

@@ -17,6 +17,7 @@ import torch
 
 from omnidrl.agent import Agent, checkpoint_config
 from omnidrl.checkpoint import load_checkpoint
+from omnidrl.pretrained import PRETRAINED, resolve_checkpoint
 from omnidrl.cli import user_errors
 from omnidrl.config import get_preset, parse_overrides
 from omnidrl.data import get_dataset
@@ -30,7 +31,8 @@ from omnidrl.logging import RerunLogger
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     who = p.add_mutually_exclusive_group(required=True)
-    who.add_argument("--checkpoint", help="a checkpoint.pt written by a training recipe")
+    who.add_argument("--checkpoint", help="a checkpoint.pt written by a training recipe, or the name of a shipped agent "
+                     f"({', '.join(sorted(PRETRAINED))})")
     who.add_argument("--policy", choices=("oracle",), help="evaluate the greedy IoU oracle instead")
     p.add_argument("--data", default=None, help="dataset name or folder (default: the checkpoint's, or synth-921)")
     p.add_argument("--split", default="test")
@@ -53,12 +55,15 @@ def main(argv=None) -> dict:
 
     state = None
     if args.checkpoint:
+        shipped = args.checkpoint in PRETRAINED and not Path(args.checkpoint).exists()
         with user_errors():
+            args.checkpoint = resolve_checkpoint(args.checkpoint)
             state = load_checkpoint(args.checkpoint)  # weights only: a file that needs code to unpickle is refused
             preset = checkpoint_config(state, args.checkpoint)
         run = state["run"]
         kind, data = run["env"], args.data or run["data"]
-        out = Path(args.out or Path(args.checkpoint).parent)
+        # results go beside the checkpoint, or under logs/ for a shipped agent (never into the installed package)
+        out = Path(args.out or (f"logs/eval-{Path(args.checkpoint).stem}" if shipped else Path(args.checkpoint).parent))
         name = f"{run['recipe']} ({state['network']['class'].rpartition(':')[2]}, {kind})"
     else:
         preset, kind, data = get_preset(args.preset), args.env or "omni", args.data or "synth-921"

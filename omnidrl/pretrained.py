@@ -1,0 +1,84 @@
+"""Agents shipped with the package, and the export that makes one from a training run.
+
+A shipped agent is a checkpoint (see :mod:`omnidrl.checkpoint`) stripped of its training state
+(optimizer, replay position, random generators): the network's weights, what rebuilds it, the
+configuration it was trained with and the run's record. It loads weights-only like any other
+checkpoint, so ``recipes/detect.py --checkpoint`` takes a shipped agent's name or a file alike.
+
+    from omnidrl.pretrained import pretrained_path
+    detector = Detector.from_checkpoint(pretrained_path("catadioptric"), camera)
+
+Every entry of :data:`PRETRAINED` names the command that trained it; ``omnidrl export
+CHECKPOINT OUT.pt`` writes the shipped file from that run's checkpoint.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+from .checkpoint import CheckpointError, load_checkpoint
+from .io import atomic_write
+
+__all__ = ["PRETRAINED", "DEFAULT_AGENT", "AGENTS_DIR", "pretrained_path", "resolve_checkpoint", "export_agent"]
+
+AGENTS_DIR = Path(__file__).resolve().parent / "agents"
+
+# name -> the file under omnidrl/agents/ and how it was made (README, "Shipped agents")
+PRETRAINED: dict[str, dict[str, str]] = {
+    "catadioptric": {
+        "file": "catadioptric.pt",
+        "camera": "catadioptric (unified model) at robot height, looking up at its mirror",
+        "command": "python recipes/multitask_ddqn.py --preset quick --set augment=photometric --seed 0",
+    },
+}
+DEFAULT_AGENT = "catadioptric"
+
+
+def pretrained_path(name: str = DEFAULT_AGENT) -> Path:
+    """The file of the shipped agent ``name`` (a ``ValueError`` naming the known ones otherwise)."""
+    if name not in PRETRAINED:
+        raise ValueError(f"no shipped agent named {name!r}; shipped: {', '.join(sorted(PRETRAINED))}")
+    path = AGENTS_DIR / PRETRAINED[name]["file"]
+    if not path.is_file():
+        raise FileNotFoundError(f"the shipped agent {name!r} is missing from this installation ({path})")
+    return path
+
+
+def resolve_checkpoint(value: str | os.PathLike | None) -> Path:
+    """A ``--checkpoint`` value as a file: an existing path, else a shipped agent's name; ``None``: the default agent."""
+    if value is None:
+        return pretrained_path(DEFAULT_AGENT)
+    path = Path(value)
+    if path.exists() or str(value) not in PRETRAINED:
+        if not path.exists():
+            raise FileNotFoundError(f"checkpoint not found: {path} (nor is it a shipped agent: "
+                                    f"{', '.join(sorted(PRETRAINED))})")
+        return path
+    return pretrained_path(str(value))
+
+
+def export_agent(checkpoint: str | os.PathLike, out: str | os.PathLike, *, overwrite: bool = False,
+                 note: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Write ``checkpoint``'s agent without its training state to ``out`` (atomically); its dict.
+
+    ``note`` (plain data) is kept under ``run["export"]``, e.g. where the agent came from.
+    Refuses to replace an existing ``out`` unless ``overwrite``.
+    """
+    import torch
+
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out} exists: choose another file or pass overwrite")
+    state = load_checkpoint(checkpoint)
+    training = state.get("training") or {}
+    if not isinstance(training, dict):
+        raise CheckpointError(f"{checkpoint}: its training record is not a dict")
+    run = dict(state["run"])
+    run["export"] = {"frames": training.get("frames"), "updates": training.get("updates"),
+                     "curve": training.get("curve"), **(note or {})}
+    shipped = {**state, "run": run, "training": None}
+    atomic_write(out, lambda tmp: torch.save(shipped, tmp))
+    load_checkpoint(out)  # what was written reads back weights-only
+    return shipped
