@@ -276,9 +276,12 @@ PRESETS: dict[str, Config] = {
     # (rectified crops: a person looks the same, upright, at every azimuth, which the CNN learns far sooner than the
     # rotated person of the paper's enclosing crop; see docs/results.md)
     "quick": _QUICK,
-    # the main job: quick's training on domain-randomised scenes (synth-dr), so that the agent meets images unlike
-    # its renderer's defaults
-    "general": dataclasses.replace(_QUICK, name="general").replace(dataset="synth-dr"),
+    # the main job: quick's training with photometric augmentation of the crops the networks learn from (colour
+    # jitter, greyscale, blur, noise, cutout); it scored higher than quick and than training on domain-randomised
+    # scenes on every test set it did not train on (docs/results.md, "Generalisation")
+    "general": dataclasses.replace(_QUICK, name="general", augment=AugmentConfig(augment="photometric")),
+    # quick's training on domain-randomised scenes (synth-dr): every randomisation of the renderer on
+    "dr": dataclasses.replace(_QUICK, name="dr").replace(dataset="synth-dr"),
     # a ceiling fisheye looking down at seated and standing people: two rings of eight start boxes (people sit all
     # over the room, far from the axis too), quick's training otherwise
     "ceiling": dataclasses.replace(_QUICK, name="ceiling").replace(dataset="synth-ceiling", start_rho=(1.0, 2.2),

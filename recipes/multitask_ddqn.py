@@ -1,7 +1,8 @@
 """Train the multi-task Double-DQN agent (the paper's "Ours") and evaluate it.
 
-    python recipes/multitask_ddqn.py                      # the main job: the general preset (synth-dr)
-    python recipes/multitask_ddqn.py --preset quick       # the paper's setting (synth-921)
+    python recipes/multitask_ddqn.py                      # the main job: the general preset (quick + augmentation)
+    python recipes/multitask_ddqn.py --preset quick       # the paper's setting (synth-921), its tables
+    python recipes/multitask_ddqn.py --preset dr          # domain-randomised scenes (synth-dr)
     python recipes/multitask_ddqn.py --preset ceiling     # ceiling fisheye cameras
     python recipes/multitask_ddqn.py --preset smoke       # seconds
 

@@ -646,3 +646,21 @@ def test_write_json_atomic_and_nan_as_null(tmp_path):
     write_json(path, {"avg_iou": 0.5, "rmse_rho": math.nan, "nested": {"x": [1.0, math.inf]}})
     assert json.loads(path.read_text()) == {"avg_iou": 0.5, "rmse_rho": None, "nested": {"x": [1.0, None]}}
     assert os.listdir(path.parent) == ["metrics.json"]
+
+
+def test_the_main_job_is_the_measured_configuration():
+    """general (the README's main job) is quick's training with photometric augmentation, the run measured in
+    docs/results.md and shipped as the catadioptric agent; dr is quick on synth-dr."""
+    import dataclasses
+
+    import torch
+
+    from omnidrl.config import Config, get_preset
+    from omnidrl.pretrained import pretrained_path
+
+    general, quick, dr = get_preset("general"), get_preset("quick"), get_preset("dr")
+    assert general.augment.augment == "photometric" and quick.augment.augment == "none"
+    assert dataclasses.replace(general, name="quick", augment=quick.augment) == quick
+    assert dataclasses.replace(dr, name="quick", data=quick.data) == quick and dr.data.dataset == "synth-dr"
+    shipped = Config.from_dict(torch.load(pretrained_path("catadioptric"), weights_only=True)["config"])
+    assert dataclasses.replace(shipped, name="general") == general
