@@ -166,8 +166,10 @@ class Detector:
         self.config: dict = {}
 
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, camera, *, device: str | torch.device = "cpu", **kwargs) -> "Detector":
-        """The agent of a training recipe's ``checkpoint.pt`` with its crop and episode settings.
+    def from_checkpoint(cls, path: str | os.PathLike, camera, *, device: str | torch.device = "cpu",
+                        max_steps: int | None = None, **kwargs) -> "Detector":
+        """The agent of a training recipe's ``checkpoint.pt`` with its crop and episode settings
+        (``max_steps``: another limit on each run's steps than the one it was trained with).
 
         Raises :class:`FileNotFoundError` for a missing file and :class:`ValueError` naming the
         file for one that is not a weights-only checkpoint, was trained on another environment,
@@ -183,6 +185,10 @@ class Detector:
             raise ValueError(f"{path}: the agent was trained on the {kind!r} environment (pixel boxes); detection needs a "
                              "world-box agent trained on the 'omni' environment (multitask_ddqn.py, ddqn.py)")
         options = env_options(checkpoint_config(state, path))
+        if max_steps is not None:
+            if int(max_steps) != max_steps or max_steps < 1:
+                raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
+            options["max_steps"] = int(max_steps)
         detector = cls(camera, None, None, env_options=options, device=device, **kwargs)
         probe = detector._env(torch.zeros(1, 3, camera.height, camera.width, dtype=torch.uint8))
         agent, _ = Agent.load(path, probe, device=detector.device)

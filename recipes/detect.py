@@ -60,6 +60,8 @@ def parse_args(argv) -> argparse.Namespace:
     p.add_argument("--batch", type=int, default=8, help="frames searched at once")
     p.add_argument("--rounds", type=int, default=8, help="the most searches per frame, with inhibition of return between "
                    "them; a frame is searched again only while its last round found someone new")
+    p.add_argument("--max-steps", type=int, default=None, help="the most steps of one run (default: the agent's, "
+                   "usually 100); fewer is faster, at some recall (docs/results.md)")
     p.add_argument("--merge-iou", type=float, default=0.3, help="proposals overlapping a detection more than this are merged")
     p.add_argument("--select-threshold", type=float, default=0.5, help="classifier score a start needs to be searched")
     p.add_argument("--min-score", type=float, default=0.0, help="drop detections scoring below this")
@@ -77,6 +79,8 @@ def parse_args(argv) -> argparse.Namespace:
     for name in ("batch", "rounds"):
         if getattr(args, name) < 1:
             p.error(f"--{name} must be >= 1")
+    if args.max_steps is not None and args.max_steps < 1:
+        p.error("--max-steps must be >= 1")
     if args.images < 0 or args.threads < 0:
         p.error("--images and --threads must be >= 0")
     if not (0 < args.scale <= 4):
@@ -154,7 +158,7 @@ def main(argv=None) -> dict:
             rboxes = {Path(a.file_name).name: a for a in load_rbox_annotations(args.rbox_annotations)}
         search_cameras = [c.scaled(args.scale) if args.scale != 1 else c for c in cameras]
         # one detector per camera (a dataset may have a calibration per image), all with the checkpoint's agent
-        detectors = [Detector.from_checkpoint(checkpoint, c, device=args.device, rounds=args.rounds,
+        detectors = [Detector.from_checkpoint(checkpoint, c, device=args.device, rounds=args.rounds, max_steps=args.max_steps,
                                               merge_iou=args.merge_iou, select_threshold=args.select_threshold,
                                               min_score=args.min_score, num_envs=min(64, 6 * args.batch))
                      for c in search_cameras]
@@ -246,7 +250,8 @@ def main(argv=None) -> dict:
     metrics = {"frames": done, "failed_frames": failed, "detections": people, "seconds": elapsed,
                "frames_per_s": done / elapsed if elapsed else 0.0, "net_evals_per_frame": sum(d.net_evals for d in detectors) / max(done, 1),
                "checkpoint": str(checkpoint), "input": args.input or f"{args.data}:{args.split}", "device": args.device,
-               "batch": args.batch, "rounds": args.rounds, "merge_iou": args.merge_iou}
+               "batch": args.batch, "rounds": args.rounds, "max_steps": detectors[0].env_options.get("max_steps"),
+               "merge_iou": args.merge_iou}
     if truth is not None and done:
         scored = multi_person_metrics(results, scored_truth, result_iou, iou_threshold=0.5)
         metrics.update(scored)

@@ -404,3 +404,18 @@ def test_detect_writes_coco_results_pictures_and_a_video(workspace, cam):
 def test_read_frames_refuses_a_camera_that_is_not_there():
     with pytest.raises(FrameError, match="could not read a frame from this camera or stream"):
         read_frames("97")
+
+
+def test_detect_max_steps_caps_every_run(workspace, cam):
+    """--max-steps replaces the checkpoint's step limit: an untrained agent (which rarely triggers) then stops each
+    run at that many steps, so the frame costs at most starts x steps evaluations."""
+    det = Detector.from_checkpoint(workspace / "multitask-omni.pt", cam, max_steps=3, rounds=1)
+    assert det._env(torch.zeros(1, 3, SIZE, SIZE, dtype=torch.uint8)).max_steps == 3
+    det.detect(torch.stack([painted(cam, PEOPLE)]))
+    assert 0 < det.net_evals <= 6 + 6 * 3 + 6  # start scores, at most 3 steps of 6 runs, the proposals' scores
+    with pytest.raises(ValueError, match="max_steps must be a positive integer"):
+        Detector.from_checkpoint(workspace / "multitask-omni.pt", cam, max_steps=0)
+    out = workspace / "out-steps"
+    m = run_detect("--checkpoint", workspace / "multitask-omni.pt", "--input", workspace / "frames", "--calibration",
+                   workspace / "calibration.yaml", "--out", out, "--max-steps", 5)
+    assert json.loads((out / "metrics.json").read_text())["max_steps"] == 5 and m["frames"] == 3
