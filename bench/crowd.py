@@ -44,7 +44,7 @@ def main(argv=None) -> None:
     torch.set_num_threads(args.threads)
 
     from omnidrl.data.render import RenderConfig, SceneRenderer, synthetic_camera
-    from omnidrl.detect import Detector
+    from omnidrl.detect import DETECT_MAX_STEPS, Detector
     from omnidrl.evaluation import multi_person_metrics
     from omnidrl.geometry import box_iou
     from omnidrl.pretrained import resolve_checkpoint
@@ -60,7 +60,8 @@ def main(argv=None) -> None:
         truth = [torch.tensor([q.box for q in s.people if q.visible >= args.min_visible], dtype=torch.float64).reshape(-1, 5)
                  for s in scenes]
         for rounds in args.rounds:
-            detector = Detector.from_checkpoint(checkpoint, camera, rounds=rounds, num_envs=min(64, 6 * args.batch))
+            detector = Detector.from_checkpoint(checkpoint, camera, rounds=rounds, num_envs=min(64, 6 * args.batch),
+                                                max_steps=DETECT_MAX_STEPS)
             detector.detect(frames[:1])  # warm-up
             detector.net_evals = 0
             results, start = [], time.perf_counter()

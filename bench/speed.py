@@ -116,11 +116,12 @@ def detection_rate(scenes: Scenes, checkpoint, crop_grid: int, batch: int = 8) -
     """``recipes/detect.py``'s search (:class:`omnidrl.detect.Detector`, its defaults) over the scenes: frames/s,
     network evaluations per frame, and the overhead: the search's time over the time spent inside the networks'
     own forward passes (the Q-network and the classifier) for the same evaluations."""
-    from omnidrl.detect import Detector
+    from omnidrl.detect import DETECT_MAX_STEPS, Detector
     from omnidrl.evaluation import multi_person_metrics
     from omnidrl.geometry import box_iou
 
-    detector = Detector.from_checkpoint(checkpoint, scenes.camera, crop_grid=crop_grid, num_envs=min(64, 6 * batch))
+    detector = Detector.from_checkpoint(checkpoint, scenes.camera, crop_grid=crop_grid, num_envs=min(64, 6 * batch),
+                                        max_steps=DETECT_MAX_STEPS)
     detector.detect(scenes.images[:1])  # warm-up
     detector.policy, detector.scorer = Timed(detector.policy), Timed(detector.scorer) if detector.scorer else None
     detector.net_evals = 0

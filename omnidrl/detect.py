@@ -45,7 +45,11 @@ from .envs import OmniDetectionEnv
 from .evaluation import run_pairs, score_starts
 from .geometry import box_iou, box_mask_windowed, box_outline
 
-__all__ = ["Detection", "Detector", "read_frames", "resolve_device", "coco_results", "draw_detections", "IMAGE_SUFFIXES",
+# the step limit of each run in recipes/detect.py (the agents train with 100): on synth-multi's test split the shipped
+# agent's AP50 is 0.820 at 40 steps against 0.830 at 100, at twice the frames per second (docs/results.md)
+DETECT_MAX_STEPS = 40
+
+__all__ = ["DETECT_MAX_STEPS", "Detection", "Detector", "read_frames", "resolve_device", "coco_results", "draw_detections", "IMAGE_SUFFIXES",
            "VIDEO_SUFFIXES", "FrameError"]
 
 

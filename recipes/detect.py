@@ -29,7 +29,7 @@ from tqdm.auto import tqdm
 
 from omnidrl.camera import CalibrationError
 from omnidrl.cli import user_errors
-from omnidrl.detect import Detector, FrameError, coco_results, draw_detections, read_frames, resolve_device
+from omnidrl.detect import DETECT_MAX_STEPS, Detector, FrameError, coco_results, draw_detections, read_frames, resolve_device
 from omnidrl.evaluation import multi_person_metrics
 from omnidrl.geometry import box_iou
 from omnidrl.logging import RerunLogger, detection_blueprint
@@ -60,8 +60,8 @@ def parse_args(argv) -> argparse.Namespace:
     p.add_argument("--batch", type=int, default=8, help="frames searched at once")
     p.add_argument("--rounds", type=int, default=8, help="the most searches per frame, with inhibition of return between "
                    "them; a frame is searched again only while its last round found someone new")
-    p.add_argument("--max-steps", type=int, default=None, help="the most steps of one run (default: the agent's, "
-                   "usually 100); fewer is faster, at some recall (docs/results.md)")
+    p.add_argument("--max-steps", type=int, default=DETECT_MAX_STEPS, help="the most steps of one run (the agents "
+                   "train with 100); fewer is faster, at some recall (docs/results.md)")
     p.add_argument("--merge-iou", type=float, default=0.3, help="proposals overlapping a detection more than this are merged")
     p.add_argument("--select-threshold", type=float, default=0.5, help="classifier score a start needs to be searched")
     p.add_argument("--min-score", type=float, default=0.0, help="drop detections scoring below this")
