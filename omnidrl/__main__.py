@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> None:
         return export(argv[1:])
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
         known = ", ".join([*COMMANDS, "export"])
-        message = __doc__.split("\n")[0] + f"\n\nsubcommands: {known}"
+        message = __doc__.split("\n")[0].replace("``", "") + f"\n\nsubcommands: {known}"
         if argv and argv[0] not in ("-h", "--help"):
             sys.exit(f"error: unknown subcommand {argv[0]!r} (choose one of {known})")
         print(message)
