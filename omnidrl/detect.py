@@ -42,6 +42,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 
 from .envs import OmniDetectionEnv
+from .envs.omni import check_crop_grid
 from .evaluation import run_pairs, score_starts
 from .geometry import box_iou, box_mask_windowed, box_outline
 
@@ -160,9 +161,7 @@ class Detector:
         self.rounds = int(rounds)
         self.min_score = float(min_score)
         self.num_envs = int(num_envs)
-        if int(crop_grid) != crop_grid or crop_grid < 0 or crop_grid == 1:
-            raise ValueError(f"crop_grid must be 0 (every pixel) or an integer >= 2, got {crop_grid!r}")
-        self.crop_grid = int(crop_grid)
+        self.crop_grid = check_crop_grid(crop_grid)
         self.skip_idle = bool(skip_idle)
         self.device = torch.device(device)
         self._iou_camera = camera.to("cpu", torch.float64)
@@ -224,7 +223,7 @@ class Detector:
     def _proposal_scores(self, env: OmniDetectionEnv, boxes: Tensor, images: Tensor, confidence: Tensor) -> Tensor:
         if self.scorer is None:
             return torch.sigmoid(confidence.nan_to_num(0.0))
-        frames = env.data_images.to(torch.float32)
+        frames = env.float_images()
         idx = images.to(env.device)
         crops, _ = env.crop(boxes.to(env.device, torch.float32), frames, idx, idx)
         td = TensorDict({"pixels": crops.clamp_(0, 255).add_(0.5).to(torch.uint8)}, batch_size=[boxes.shape[0]], device=env.device)

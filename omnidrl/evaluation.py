@@ -148,54 +148,55 @@ def run_pairs(
     bar = tqdm(total=r, desc="evaluating", unit="run", disable=not progress, leave=False)
     if skip_idle:
         env.idle = slot_run >= r
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        td = env.reset()
-        while done_runs < r:
-            busy = slot_run < r
-            if skip_idle and not bool(busy.all()):
-                rows = busy.nonzero().flatten().to(td.device)
-                acted = policy(td[rows])
-                chosen = torch.zeros(n, acted.get("action").shape[-1], dtype=acted.get("action").dtype, device=td.device)
-                chosen[:, 0] = 1  # the idle slots' move, never read
-                chosen[rows] = acted.get("action")
-                td.set("action", chosen)
-                if "action_value" in acted.keys():
-                    full = torch.zeros(n, *acted.get("action_value").shape[1:], dtype=acted.get("action_value").dtype, device=td.device)
-                    full[rows] = acted.get("action_value")
-                    td.set("action_value", full)
-            else:
-                td = policy(td)
-            action = td.get("action").argmax(-1).cpu()
-            value = td.get("action_value", None)
-            td = env.step(td)
-            if on_step is not None:
-                on_step(env, td)
-            nxt = td.get("next")
-            done = nxt.get("done").reshape(n).cpu()
-            active = slot_run < r
-            finished = done & active
-            if finished.any():
-                runs = slot_run[finished]
-                out["triggered"][runs] = (action[finished] == TRIGGER)
-                out["steps"][runs] = nxt.get("step_count").reshape(n).cpu()[finished]
-                out["iou"][runs] = nxt.get("iou").reshape(n).cpu()[finished]
-                out["box"][runs] = nxt.get("box").cpu()[finished]
-                out["target_box"][runs] = nxt.get("target_box").cpu()[finished]
-                if value is not None:
-                    out["confidence"][runs] = value[..., TRIGGER].reshape(n).float().cpu()[finished]
-                done_runs += int(finished.sum())
-                bar.update(int(finished.sum()))
-            td = step_mdp(td)
-            if done.any():
-                # reset finished slots; they pick up the next pairs in order
-                slot_run[done] = torch.arange(next_run, next_run + int(done.sum()))
-                next_run += int(done.sum())
-                if skip_idle:
-                    env.idle = slot_run >= r
-                td.set("_reset", done.reshape(n, 1).to(env.device))
-                td = env.reset(td)
-    bar.close()
-    env.idle = None
+    try:
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            td = env.reset()
+            while done_runs < r:
+                busy = slot_run < r
+                if skip_idle and not bool(busy.all()):
+                    rows = busy.nonzero().flatten().to(td.device)
+                    acted = policy(td[rows])
+                    chosen = torch.zeros(n, acted.get("action").shape[-1], dtype=acted.get("action").dtype, device=td.device)
+                    chosen[:, 0] = 1  # the idle slots' move, never read
+                    chosen[rows] = acted.get("action")
+                    td.set("action", chosen)
+                    if "action_value" in acted.keys():
+                        full = torch.zeros(n, *acted.get("action_value").shape[1:], dtype=acted.get("action_value").dtype, device=td.device)
+                        full[rows] = acted.get("action_value")
+                        td.set("action_value", full)
+                else:
+                    td = policy(td)
+                action = td.get("action").argmax(-1).cpu()
+                value = td.get("action_value", None)
+                td = env.step(td)
+                if on_step is not None:
+                    on_step(env, td)
+                nxt = td.get("next")
+                done = nxt.get("done").reshape(n).cpu()
+                finished = done & busy
+                if finished.any():
+                    runs = slot_run[finished]
+                    out["triggered"][runs] = (action[finished] == TRIGGER)
+                    out["steps"][runs] = nxt.get("step_count").reshape(n).cpu()[finished]
+                    out["iou"][runs] = nxt.get("iou").reshape(n).cpu()[finished]
+                    out["box"][runs] = nxt.get("box").cpu()[finished]
+                    out["target_box"][runs] = nxt.get("target_box").cpu()[finished]
+                    if value is not None:
+                        out["confidence"][runs] = value[..., TRIGGER].reshape(n).float().cpu()[finished]
+                    done_runs += int(finished.sum())
+                    bar.update(int(finished.sum()))
+                td = step_mdp(td)
+                if done.any():
+                    # reset finished slots; they pick up the next pairs in order
+                    slot_run[done] = torch.arange(next_run, next_run + int(done.sum()))
+                    next_run += int(done.sum())
+                    if skip_idle:
+                        env.idle = slot_run >= r
+                    td.set("_reset", done.reshape(n, 1).to(env.device))
+                    td = env.reset(td)
+    finally:  # the env is left as it was, whatever happened
+        env.idle = None
+        bar.close()
     return out
 
 

@@ -51,12 +51,11 @@ def resolve_checkpoint(value: str | os.PathLike | None) -> Path:
     if value is None:
         return pretrained_path(DEFAULT_AGENT)
     path = Path(value)
-    if path.exists() or str(value) not in PRETRAINED:
-        if not path.exists():
-            raise FileNotFoundError(f"checkpoint not found: {path} (nor is it a shipped agent: "
-                                    f"{', '.join(sorted(PRETRAINED))})")
+    if path.exists():
         return path
-    return pretrained_path(str(value))
+    if str(value) in PRETRAINED:
+        return pretrained_path(str(value))
+    raise FileNotFoundError(f"checkpoint not found: {path} (nor is it a shipped agent: {', '.join(sorted(PRETRAINED))})")
 
 
 def export_agent(checkpoint: str | os.PathLike, out: str | os.PathLike, *, overwrite: bool = False,

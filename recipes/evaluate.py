@@ -17,7 +17,7 @@ import torch
 
 from omnidrl.agent import Agent, checkpoint_config
 from omnidrl.checkpoint import load_checkpoint
-from omnidrl.pretrained import PRETRAINED, resolve_checkpoint
+from omnidrl.pretrained import AGENTS_DIR, PRETRAINED, resolve_checkpoint
 from omnidrl.cli import user_errors
 from omnidrl.config import get_preset, parse_overrides
 from omnidrl.data import get_dataset
@@ -55,7 +55,6 @@ def main(argv=None) -> dict:
 
     state = None
     if args.checkpoint:
-        shipped = args.checkpoint in PRETRAINED and not Path(args.checkpoint).exists()
         with user_errors():
             args.checkpoint = resolve_checkpoint(args.checkpoint)
             state = load_checkpoint(args.checkpoint)  # weights only: a file that needs code to unpickle is refused
@@ -63,7 +62,8 @@ def main(argv=None) -> dict:
         run = state["run"]
         kind, data = run["env"], args.data or run["data"]
         # results go beside the checkpoint, or under logs/ for a shipped agent (never into the installed package)
-        out = Path(args.out or (f"logs/eval-{Path(args.checkpoint).stem}" if shipped else Path(args.checkpoint).parent))
+        shipped = args.checkpoint.resolve().parent == AGENTS_DIR
+        out = Path(args.out or (f"logs/eval-{args.checkpoint.stem}" if shipped else args.checkpoint.parent))
         name = f"{run['recipe']} ({state['network']['class'].rpartition(':')[2]}, {kind})"
     else:
         preset, kind, data = get_preset(args.preset), args.env or "omni", args.data or "synth-921"

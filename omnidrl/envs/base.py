@@ -227,6 +227,10 @@ class BoxSearchEnv(EnvBase):
             self._images_stale.zero_()
         return self._images
 
+    def float_images(self) -> Tensor:
+        """(M, 3, H, W) float32: the dataset's images (the shared copy with ``share_images``)."""
+        return self._shared_float if self.share_images else self.data_images.to(torch.float32)
+
     # ------------------------------------------------------------------ subclass hooks
     @property
     def num_starts(self) -> int:
@@ -415,19 +419,20 @@ class BoxSearchEnv(EnvBase):
         idx_slots = torch.arange(self.num_envs, device=self.device) if every else slots
         box = self.box if every else self.box[slots]
         idle = None if self.idle is None else self.idle.to(self.device)[idx_slots]
-        if idle is not None and idle.any():
-            busy = (~idle).nonzero().flatten()
-            crops = self.images_float.new_zeros(idx_slots.numel(), 3, self.crop_size, self.crop_size)
+        busy = None if idle is None or not idle.any() else (~idle).nonzero().flatten()  # None: every row is cropped
+        rows = idx_slots if busy is None else idx_slots[busy]
+        if self.share_images:  # each row reads its dataset image
+            source, index = self._shared_float, self.image_index[rows]
+        else:  # each row reads its slot's copy (all slots at once: the whole batch)
+            source, index = self.images_float, None if every and busy is None else rows
+        if busy is None:
+            crops, bounds = self.crop(box, source, index, self.image_index[rows])
+        else:
+            crops = torch.zeros(idx_slots.numel(), 3, self.crop_size, self.crop_size, device=self.device)
             bounds = torch.zeros(idx_slots.numel(), 4, device=self.device)
             if busy.numel():
-                rows = idx_slots[busy]
-                source, index = (self._shared_float, self.image_index[rows]) if self.share_images else (self.images_float, rows)
                 part, part_bounds = self.crop(box[busy], source, index, self.image_index[rows])
                 crops[busy], bounds[busy] = part, part_bounds.to(bounds.dtype)
-        elif self.share_images:
-            crops, bounds = self.crop(box, self._shared_float, self.image_index[idx_slots], self.image_index[idx_slots])
-        else:
-            crops, bounds = self.crop(box, self.images_float, None if every else slots, self.image_index[idx_slots])
         if target is None:
             target = self._target(box, idx_slots)
         iou, idx, coverage = target

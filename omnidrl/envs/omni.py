@@ -41,6 +41,7 @@ uniform random boxes, or a mix (``train_start``).
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Sequence
 
@@ -56,6 +57,14 @@ __all__ = ["OmniDetectionEnv", "OMNI_ACTION_NAMES"]
 OMNI_ACTION_NAMES = ("rho+", "rho-", "beta+", "beta-", "w+", "w-", "h+", "h-", "trigger")
 
 
+def check_crop_grid(crop_grid) -> int:
+    """``crop_grid`` as an int: 0 (every pixel projected) or a lattice of at least 2 points a side."""
+    if int(crop_grid) != crop_grid or crop_grid < 0 or crop_grid == 1:
+        raise ValueError(f"crop_grid must be 0 (every pixel) or an integer >= 2, got {crop_grid!r}")
+    return int(crop_grid)
+
+
+@functools.lru_cache(maxsize=8)
 def linear_interpolation_matrix(g: int, s: int) -> Tensor:
     """(s, g) weights of linear interpolation from ``g`` evenly spaced samples to ``s`` (both ends shared,
     as ``align_corners=True``): row i holds the two weights of output i's neighbours."""
@@ -162,11 +171,9 @@ class OmniDetectionEnv(BoxSearchEnv):
         if not rings or len(start_size) != 2 or min(start_size) <= 0 or min(rings) <= 0 or not all(map(math.isfinite, rings)):
             raise ValueError(f"start_rho must be > 0 (one distance or several) and start_size a positive (w, h), "
                              f"got {start_rho}, {start_size}")
-        if int(crop_grid) != crop_grid or crop_grid < 0 or crop_grid == 1:
-            raise ValueError(f"crop_grid must be 0 (every pixel) or an integer >= 2, got {crop_grid!r}")
+        self.crop_grid = check_crop_grid(crop_grid)
         self.crop_mode = crop_mode
         self.crop_context = float(crop_context)
-        self.crop_grid = int(crop_grid)
         self._gt_areas: Tensor | None = None
         self.max_angular_width = max_angular_width
         device = kwargs.get("device", "cpu")
