@@ -1,4 +1,4 @@
-"""The ``omnidrl`` command: ``omnidrl train|ddqn|caicedo|evaluate|detect|make-dataset|export [options]``.
+"""The ``omnidrl`` command: ``omnidrl train|ddqn|caicedo|evaluate|detect|refine|make-dataset|export [options]``.
 
 Each subcommand runs the recipe of the same job (``recipes/multitask_ddqn.py`` for ``train``, and so
 on) with the options given; ``omnidrl <subcommand> --help`` shows them. The recipes are part of
@@ -20,6 +20,7 @@ COMMANDS = {
     "caicedo": "caicedo.py",
     "evaluate": "evaluate.py",
     "detect": "detect.py",
+    "refine": "refine_boxes.py",
     "make-dataset": "make_dataset.py",
 }
 

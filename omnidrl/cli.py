@@ -42,7 +42,10 @@ def training_parser(description: str, *, default_preset: str = "quick", unwarp: 
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     p.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--workers", type=int, default=1, help="collector processes (TorchRL's multi-process collector)")
+    p.add_argument("--workers", type=int, default=1, help="collector processes (TorchRL's multi-process collector), "
+                   "or remote collectors with --collector ray")
+    p.add_argument("--collector", default="multiprocess", choices=("multiprocess", "ray"),
+                   help="ray: TorchRL's RayCollector on the cluster $RAY_ADDRESS names, or a local one (README, 'A cluster')")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (0: torch's choice); small batched ops "
                    "run far faster on one thread, so run one training per core instead")
     if unwarp:

@@ -127,6 +127,8 @@ class Detector:
         skip_idle: slots without a run left are neither cropped nor given to the policy
             (:func:`~omnidrl.evaluation.run_pairs`); a policy that reads the env's whole
             batch (the greedy IoU oracle) needs False.
+        refiner: a :class:`~omnidrl.refine.Refiner` that corrects every triggered box before
+            it is scored, merged and reported (None: the agent's boxes as they are).
     """
 
     def __init__(
@@ -143,6 +145,7 @@ class Detector:
         num_envs: int = 64,
         crop_grid: int = 22,
         skip_idle: bool = True,
+        refiner=None,
         device: str | torch.device = "cpu",
     ) -> None:
         if int(rounds) != rounds or rounds < 1:
@@ -163,6 +166,7 @@ class Detector:
         self.num_envs = int(num_envs)
         self.crop_grid = check_crop_grid(crop_grid)
         self.skip_idle = bool(skip_idle)
+        self.refiner = refiner
         self.device = torch.device(device)
         self._iou_camera = camera.to("cpu", torch.float64)
         self.net_evals = 0  # policy and classifier forward passes (per crop) so far
@@ -263,6 +267,9 @@ class Detector:
             if not hit.any():
                 break
             boxes, images = res["box"][hit], pairs[hit, 0]
+            if self.refiner is not None:  # the refined boxes are the proposals from here on
+                boxes = self.refiner.refine(env, boxes.to(env.device), images.to(env.device)).cpu()
+                self.net_evals += boxes.shape[0] * self.refiner.iterations
             score = self._proposal_scores(env, boxes, images, res["confidence"][hit])
             active = torch.zeros(b, dtype=torch.bool)
             for i in torch.argsort(-score, stable=True).tolist():

@@ -252,12 +252,15 @@ def evaluate(
     select_threshold: float | None = 0.5,
     progress: bool = True,
     on_step: Callable[[BoxSearchEnv, TensorDictBase], None] | None = None,
+    refiner=None,
 ) -> tuple[dict[str, float], RunRecords]:
     """Run the test protocol (module docstring) on every image of an eval-mode ``env``.
 
     ``scorer`` maps a TensorDict of start observations to (N,) scores (None: all starts
-    run). Returns the metrics (plus ``detections_per_s`` and ``net_evals_per_image``, the
-    policy and scorer forward passes per image) and the per-run records.
+    run). ``refiner`` (an :class:`omnidrl.refine.Refiner`) corrects every triggered box
+    before it is scored, which is then judged against the person it overlaps most. Returns
+    the metrics (plus ``detections_per_s`` and ``net_evals_per_image``, the policy and scorer
+    forward passes per image) and the per-run records.
     """
     if env.mode != "eval":
         raise ValueError("evaluate needs an environment built with mode='eval'")
@@ -266,6 +269,8 @@ def evaluate(
     scores = score_starts(env, scorer, m)
     pairs, rank = select_pairs(scores, select_threshold if scorer is not None else None)
     res = run_pairs(env, policy, pairs, progress=progress, on_step=on_step)
+    if refiner is not None:
+        res["box"], res["iou"], res["target_box"] = refiner.refine_runs(env, pairs[:, 0], res["box"], res["triggered"])
     elapsed = time.perf_counter() - start
     records = RunRecords(
         image_index=pairs[:, 0],

@@ -32,6 +32,13 @@ PRETRAINED: dict[str, dict[str, str]] = {
         "camera": "catadioptric (unified model) at robot height, looking up at its mirror",
         "command": "python recipes/multitask_ddqn.py --preset quick --set augment=photometric --seed 0",
     },
+    # a box refiner (omnidrl.refine), not an agent: evaluate.py / detect.py --refiner catadioptric-refiner
+    "catadioptric-refiner": {
+        "file": "catadioptric-refiner.pt",
+        "camera": "the catadioptric camera's scenes (synth-921's train split); corrects any agent's world boxes",
+        "command": "python recipes/refine_boxes.py --seed 0",
+        "kind": "refiner",
+    },
 }
 DEFAULT_AGENT = "catadioptric"
 

@@ -15,6 +15,8 @@ runs: a recipe builds those and hands them over.
 
 from __future__ import annotations
 
+import dataclasses
+
 import signal
 import sys
 import time
@@ -155,6 +157,61 @@ class Evaluator:
         return metrics
 
 
+COLLECTORS = ("multiprocess", "ray")
+
+
+def ray_collector(factories: list, policy, *, frames_per_batch: int, total_frames: int):
+    """TorchRL's ``RayCollector``: one remote collector (one CPU) per environment factory, batches
+    gathered synchronously (``frames_per_batch`` in all, as ``MultiSyncCollector``'s).
+
+    It joins the Ray cluster ``$RAY_ADDRESS`` names (``ray start --head`` on one machine,
+    ``ray start --address HEAD:6379`` on the others), else starts a local one for the run. Every
+    node needs the dataset (a built-in one renders itself into each node's cache on first use; a
+    folder must be at the same path everywhere). Needs ``pip install "omnidrl[distributed]"``.
+    """
+    import os
+
+    try:
+        from torchrl.collectors.distributed import RayCollector
+    except ImportError as exc:  # torchrl imports ray lazily; a missing ray surfaces here or at init
+        raise ValueError(f"the ray collector needs Ray: pip install 'omnidrl[distributed]' ({exc})") from None
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        raise ValueError("the ray collector needs Ray: pip install 'omnidrl[distributed]'") from None
+    from tensordict import TensorDict
+    from torchrl.collectors.weight_update import RayWeightUpdater
+
+    class ObjectStoreWeights(RayWeightUpdater):
+        """TorchRL's object-store weight updater, reading the collector's remote collectors when it syncs
+        (its default scheme rendezvouses through a torch.distributed store, which timed out on
+        loaded machines)."""
+
+        def __init__(self, weights):
+            super().__init__(policy_weights=weights, remote_collectors=[], max_interval=0)
+
+        @property
+        def remote_collectors(self):
+            return [] if self.collector is None else self.collector.remote_collectors
+
+        @remote_collectors.setter
+        def remote_collectors(self, value):
+            pass
+
+        def _skip_update(self, worker_id: int) -> bool:
+            return False
+
+        def _sync_weights_with_worker(self, worker_id: int, server_weights) -> None:
+            self.remote_collectors[worker_id].update_policy_weights_.remote(policy_weights=server_weights)
+
+    init = {"include_dashboard": False, "log_to_driver": False}
+    if not os.environ.get("RAY_ADDRESS"):
+        init["num_cpus"] = len(factories)
+    return RayCollector(factories, policy, frames_per_batch=frames_per_batch, total_frames=total_frames,
+                        num_collectors=len(factories), sync=True, ray_init_config=init, remote_configs={"num_cpus": 1},
+                        weight_updater=ObjectStoreWeights(TensorDict.from_module(policy).data.lock_()))
+
+
 def log_collected(logger, env: BoxSearchEnv, data: TensorDictBase, step: int, env_index: int = 0) -> None:
     """Stream one env slot's transitions of a collected batch (N, T) to a :class:`~omnidrl.logging.RerunLogger`.
 
@@ -236,7 +293,11 @@ class Trainer:
         run: plain data stored with checkpoints and metrics (recipe, environment, data, seed).
         demonstrations: an oracle policy whose transitions seed the buffer (``config.expert``).
         env_factory, workers: with ``workers > 1``, TorchRL's ``MultiSyncCollector`` over
-            ``workers`` copies of ``env_factory()``.
+            ``workers`` environments ``env_factory()`` builds (an
+            :class:`~omnidrl.envs.EnvFactory`'s seed is offset by 1000 per worker).
+        collector: ``"multiprocess"`` (the above) or ``"ray"``: TorchRL's ``RayCollector``, one
+            remote collector per worker (any ``workers`` >= 1) on the Ray cluster that
+            ``$RAY_ADDRESS`` names, or on a local one started for the run (README, "A cluster").
     """
 
     env: BoxSearchEnv
@@ -252,6 +313,7 @@ class Trainer:
     demonstrations: Callable | None = None
     env_factory: Callable | None = None
     workers: int = 1
+    collector: str = "multiprocess"
     device: str = "cpu"
     progress: bool = True
     name: str = "train"
@@ -259,9 +321,12 @@ class Trainer:
     def __post_init__(self) -> None:
         from .envs.oracle import GreedyIoUPolicy
 
-        if self.workers > 1 and any(isinstance(m, GreedyIoUPolicy) for m in self.policy.modules()):
-            raise ValueError("--workers > 1 needs the oracle's aids off (--guided 0 --margin 0): the oracle reads "
-                             "the environment of this process")
+        if self.collector not in COLLECTORS:
+            raise ValueError(f"collector must be one of {COLLECTORS}, got {self.collector!r}")
+        remote = self._remote = self.workers > 1 or self.collector == "ray"
+        if remote and any(isinstance(m, GreedyIoUPolicy) for m in self.policy.modules()):
+            raise ValueError("with workers > 1 the oracle cannot be a policy module (it reads the environment of this "
+                             "process): label in the environment instead, make_env(..., oracle_labels=True)")
         self.checkpoint_path = self.folder.checkpoint_path
         self.logger = None
         self.frames, self.updates, self.elapsed_before = 0, 0, 0.0
@@ -320,9 +385,14 @@ class Trainer:
     def _collector(self, remaining: int):
         frames_per_batch = self.config.train.frames_per_batch
         total = max(remaining, frames_per_batch)
-        if self.workers > 1:
-            return MultiSyncCollector([self.env_factory] * self.workers, self.policy, frames_per_batch=frames_per_batch,
-                                      total_frames=total, device=self.device)
+        if self.workers > 1 or self.collector == "ray":  # each worker's environment draws its own images and starts
+            seeded = dataclasses.is_dataclass(self.env_factory) and hasattr(self.env_factory, "seed")
+            factories = [dataclasses.replace(self.env_factory, seed=self.env_factory.seed + 1000 * k) if seeded
+                         else self.env_factory for k in range(self.workers)]
+            if self.collector == "ray":
+                return ray_collector(factories, self.policy, frames_per_batch=frames_per_batch, total_frames=total)
+            return MultiSyncCollector(factories, self.policy, frames_per_batch=frames_per_batch, total_frames=total,
+                                      device=self.device)
         return Collector(self.env, self.policy, frames_per_batch=frames_per_batch, auto_register_policy_transforms=False,
                          total_frames=total, device=self.device)
 
@@ -347,24 +417,30 @@ class Trainer:
         bar = tqdm(total=train.total_frames, initial=self.frames, desc=self.name, unit="frame", disable=not self.progress)
         last_ckpt = last_eval = self.frames
         temperature = self.schedules.get("exploration")
+        collect_s = update_s = 0.0  # time waiting for the collector, and in updates
+        frames_before, updates_before = self.frames, self.updates
+        waited = time.perf_counter()
         try:
             with stop_on_signals() as stop:
                 for data in collector:
+                    collect_s += time.perf_counter() - waited
                     stop.check()
                     if self.frames >= train.total_frames:
                         break
                     self.frames += data.numel()
                     bar.update(data.numel())
-                    if self.workers == 1 and self.logger is not None:
+                    if not self._remote and self.logger is not None:  # (remote envs' images are not here)
                         log_collected(self.logger, self.env, data if data.ndim == 2 else data.unsqueeze(0), self.frames)
                     self.buffer.extend(replay_view(data.reshape(-1)))
                     for module in self.schedules.values():
                         module.step(data.numel())
                     if len(self.buffer) >= train.warmup_frames:
+                        began = time.perf_counter()
                         for _ in range(train.updates_per_batch):
                             stop.check()
                             self.update(self.buffer.sample().to(self.device))
                         collector.update_policy_weights_()
+                        update_s += time.perf_counter() - began
                     if self.logger is not None:
                         guided = self.schedules.get("guided")
                         self.logger.log_update(self.frames, temperature=getattr(temperature, "temperature", None),
@@ -389,6 +465,7 @@ class Trainer:
                     if self.frames - last_ckpt >= train.checkpoint_every:
                         self.save()
                         last_ckpt = self.frames
+                    waited = time.perf_counter()
         except KeyboardInterrupt:
             self.save()
             collector.shutdown()
@@ -400,8 +477,13 @@ class Trainer:
         self.save()
         train_seconds = self.elapsed()
         metrics = self.evaluator(0)
+        # throughput of this session's loop: frames per second spent waiting for the collector, updates per second
+        # spent updating (the rest: storing, logging, periodic evaluations and checkpoints)
         metrics.update(train_seconds=train_seconds, wall_seconds=self.elapsed(), updates=self.updates,
-                       train_steps=self.frames, curve=self.curve + [self._point(metrics)])
+                       train_steps=self.frames, curve=self.curve + [self._point(metrics)], workers=self.workers,
+                       collect_seconds=collect_s, update_seconds=update_s,
+                       frames_per_s=(self.frames - frames_before) / collect_s if collect_s else 0.0,
+                       updates_per_s=(self.updates - updates_before) / update_s if update_s else 0.0)
         if self.logger is not None:
             self.logger.log_eval({k: v for k, v in metrics.items() if isinstance(v, (int, float)) and not isinstance(v, bool)},
                                  self.frames)

@@ -42,18 +42,17 @@ def main(argv=None) -> dict:
     # data: training slots draw random train images; evaluation walks the test split
     _, train_set, test_set = load_splits(args.data, show)
     # environment and agent: the paper's DQN-only network, TorchRL's QValueActor over it (honouring the no-undo mask)
+    oracle_aids = max(cfg.expert.guided) > 0 or cfg.loss.expert_margin > 0  # guided exploration, DQfD's margin
     with user_errors(f"preset {cfg.name!r}: "):  # a value the environment or the network rejects: one line
-        env = make_env(train_set, cfg, device=args.device, seed=args.seed)
+        env = make_env(train_set, cfg, device=args.device, seed=args.seed, oracle_labels=oracle_aids)
         agent = Agent(DQNNet(cfg.env.crop_size, extra_dim(env), hidden=cfg.network.hidden).to(args.device), env)
 
-    # exploration; the greedy IoU oracle labels every step and guides some actions (Caicedo & Lazebnik)
+    # exploration; the env's OracleLabels transform labels every state with the greedy IoU oracle's move,
+    # which guides some actions (Caicedo & Lazebnik)
     exploration = BoltzmannExploration(*cfg.exploration.temperature, cfg.exploration.anneal_frames)
-    labeller = GreedyIoUPolicy(env, trigger_iou=cfg.expert.expert_trigger_iou or None, action_key="expert_action",
-                               value_key="expert_value")
     guided = GuidedExploration(*cfg.expert.guided, cfg.expert.guided_frames, iou_threshold=env.iou_threshold,
                                generator=env.rng)
-    oracle_aids = max(cfg.expert.guided) > 0 or cfg.loss.expert_margin > 0
-    policy = TensorDictSequential(agent.actor, exploration, *([labeller, guided] if oracle_aids else []))
+    policy = TensorDictSequential(agent.actor, exploration, *([guided] if oracle_aids else []))
     storage = (LazyMemmapStorage(cfg.buffer.buffer_size, scratch_dir=folder.path / "replay") if cfg.buffer.memmap_buffer
                else LazyTensorStorage(cfg.buffer.buffer_size))
     buffer = TensorDictReplayBuffer(storage=storage, batch_size=cfg.buffer.batch_size)
@@ -75,8 +74,10 @@ def main(argv=None) -> dict:
         trainer = Trainer(env, policy, agent, buffer, learner, cfg, evaluator, folder, run,
                           schedules={"exploration": exploration, "guided": guided},
                           demonstrations=GreedyIoUPolicy(env, trigger_iou=cfg.expert.expert_trigger_iou or None),
-                          env_factory=EnvFactory(args.data, "train", cfg, device=args.device, seed=args.seed),
-                          workers=args.workers, device=args.device, progress=show, name=f"{recipe} [{cfg.name}]")
+                          env_factory=EnvFactory(args.data, "train", cfg, device=args.device, seed=args.seed,
+                                                 oracle_labels=oracle_aids),
+                          workers=args.workers, collector=args.collector, device=args.device, progress=show,
+                          name=f"{recipe} [{cfg.name}]")
     folder.start()  # (with --overwrite, the old run's files go now)
     with RerunLogger(folder.path.name, folder.path.parent, spawn=args.rerun_spawn, connect=args.rerun_connect,
                      log_every=args.rerun_every, action_names=env.action_names, file_name=folder.recording_name) as logger:

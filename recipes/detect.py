@@ -38,6 +38,7 @@ from omnidrl.pretrained import DEFAULT_AGENT, PRETRAINED, resolve_checkpoint
 from omnidrl.rbox import load_rbox_annotations, score_against_rboxes
 from omnidrl.run import check_writable_folder
 from omnidrl.io import write_json
+from omnidrl.refine import Refiner
 
 
 def parse_args(argv) -> argparse.Namespace:
@@ -62,6 +63,8 @@ def parse_args(argv) -> argparse.Namespace:
                    "them; a frame is searched again only while its last round found someone new")
     p.add_argument("--max-steps", type=int, default=DETECT_MAX_STEPS, help="the most steps of one run (the agents "
                    "train with 100); fewer is faster, at some recall (docs/results.md)")
+    p.add_argument("--refiner", default=None, help="a box refiner (recipes/refine_boxes.py's refiner.pt, or a shipped "
+                   "one's name) correcting every detection's world box; default: none")
     p.add_argument("--merge-iou", type=float, default=0.3, help="proposals overlapping a detection more than this are merged")
     p.add_argument("--select-threshold", type=float, default=0.5, help="classifier score a start needs to be searched")
     p.add_argument("--min-score", type=float, default=0.0, help="drop detections scoring below this")
@@ -156,13 +159,14 @@ def main(argv=None) -> dict:
             frames, total = ((name, frame, 0) for name, frame in read_frames(args.input)), None
         if args.rbox_annotations:
             rboxes = {Path(a.file_name).name: a for a in load_rbox_annotations(args.rbox_annotations)}
+        refiner = Refiner.load(resolve_checkpoint(args.refiner), device=args.device) if args.refiner else None
         search_cameras = [c.scaled(args.scale) if args.scale != 1 else c for c in cameras]
         # one detector per camera (a dataset may have a calibration per image), all with the checkpoint's agent
         detectors = [Detector.from_checkpoint(checkpoint, c, device=args.device, rounds=args.rounds, max_steps=args.max_steps,
                                               merge_iou=args.merge_iou, select_threshold=args.select_threshold,
-                                              min_score=args.min_score, num_envs=min(64, 6 * args.batch))
+                                              min_score=args.min_score, num_envs=min(64, 6 * args.batch), refiner=refiner)
                      for c in search_cameras]
-    except (FileNotFoundError, ValueError, CalibrationError) as exc:
+    except (FileNotFoundError, ValueError, CalibrationError) as exc:  # (CheckpointError is a ValueError)
         sys.exit(f"error: {exc}")
     if args.images:
         frames, total = islice(frames, args.images), min(total or args.images, args.images)
@@ -249,7 +253,7 @@ def main(argv=None) -> dict:
     elapsed = time.perf_counter() - start
     metrics = {"frames": done, "failed_frames": failed, "detections": people, "seconds": elapsed,
                "frames_per_s": done / elapsed if elapsed else 0.0, "net_evals_per_frame": sum(d.net_evals for d in detectors) / max(done, 1),
-               "checkpoint": str(checkpoint), "input": args.input or f"{args.data}:{args.split}", "device": args.device,
+               "checkpoint": str(checkpoint), "refiner": args.refiner, "input": args.input or f"{args.data}:{args.split}", "device": args.device,
                "batch": args.batch, "rounds": args.rounds, "max_steps": detectors[0].env_options.get("max_steps"),
                "merge_iou": args.merge_iou}
     if truth is not None and done:

@@ -26,6 +26,7 @@ from omnidrl.envs import GreedyIoUPolicy, first_images, make_env
 from omnidrl.evaluation import evaluate, format_paper_table
 from omnidrl.io import write_json
 from omnidrl.logging import RerunLogger
+from omnidrl.refine import Refiner
 
 
 def main(argv=None) -> dict:
@@ -49,9 +50,18 @@ def main(argv=None) -> dict:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
                    help="change a field of the checkpoint's (or --preset's) preset for this evaluation, e.g. --set no_undo=true "
                         "or --set max_steps=200; repeatable")
+    p.add_argument("--refiner", default=None, help="a box refiner (recipes/refine_boxes.py's refiner.pt, or the name of a "
+                   "shipped one) that corrects every detection's world box before it is scored")
+    p.add_argument("--refine-iterations", type=int, default=None, help="refinements in a row (default: the refiner's own)")
     p.add_argument("--rerun-spawn", action="store_true")
     p.add_argument("--rerun-connect", default=None, metavar="URL")
     args = p.parse_args(argv)
+    if args.refine_iterations is not None and args.refine_iterations < 1:
+        p.error("--refine-iterations must be >= 1")
+    refiner = None
+    if args.refiner:  # read first: a wrong file fails before the data is loaded
+        with user_errors("--refiner: "):
+            refiner = Refiner.load(resolve_checkpoint(args.refiner), iterations=args.refine_iterations, device=args.device)
 
     state = None
     if args.checkpoint:
@@ -110,15 +120,21 @@ def main(argv=None) -> dict:
             steps["n"] += 1
             logger.log_env_step(env_, td, step=steps["n"])
 
+    if refiner is not None:
+        if kind != "omni":
+            sys.exit("error: --refiner corrects world boxes: it needs the 'omni' environment")
+        name += " + refiner"
+
     threshold = 1e-6 if state is None else 0.5
     with torch.no_grad():
-        metrics, records = evaluate(env, policy, scorer, select_threshold=threshold, on_step=on_step)
+        metrics, records = evaluate(env, policy, scorer, select_threshold=threshold, on_step=on_step, refiner=refiner)
     metrics["train_steps"] = train_steps
     if logger is not None:
         logger.log_eval(metrics)
         logger.close()
     write_json(out / ("metrics.json" if state is None else "eval_metrics.json"),
-               {"method": name, "data": data, "split": args.split, "min_people": args.min_people, "overrides": overrides, **metrics})
+               {"method": name, "data": data, "split": args.split, "min_people": args.min_people, "overrides": overrides,
+                "refiner": args.refiner, **metrics})
     print(format_paper_table({name: metrics}))
     extra = {k: round(metrics[k], 4) for k in ("rmse_rho", "rmse_beta", "std_rho", "std_beta", "detections_per_s") if k in metrics}
     print(extra)

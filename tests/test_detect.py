@@ -117,6 +117,43 @@ def test_detector_proposals_outlines_and_duplicates(cam):
     assert len(det0.detect(frames[:1])[0]) < 6
 
 
+class ShiftOutwards:
+    """A stand-in refiner: every box 10 % further from the axis and 0.05 rad turned, recording what it was given."""
+
+    iterations = 1
+
+    def __init__(self):
+        self.seen = []
+
+    def refine(self, env, box, image_idx):
+        self.seen.append((box.clone(), image_idx.clone()))
+        out = box.clone()
+        out[:, 0] *= 1.1
+        out[:, 1] += 0.05
+        return out
+
+
+def test_detector_reports_the_refined_boxes(cam):
+    frames = torch.stack([painted(cam, PEOPLE[:1]), painted(cam, [])])
+    plain = Detector(cam, TriggerAtOnce(q=2.0), None, env_options={"crop_size": 16}, merge_iou=1.0, rounds=1, num_envs=12)
+    refiner = ShiftOutwards()
+    refined = Detector(cam, TriggerAtOnce(q=2.0), None, env_options={"crop_size": 16}, merge_iou=1.0, rounds=1, num_envs=12,
+                       refiner=refiner)
+    before, after = plain.detect(frames), refined.detect(frames)
+    assert len(refiner.seen) == 1 and refiner.seen[0][0].shape == (12, 5)  # every trigger of the round, in one call
+    for a, b in zip(before, after):
+        assert len(a) == len(b) == 6
+        got = torch.tensor(sorted(d.box for d in b), dtype=torch.float64)
+        want = torch.tensor(sorted(d.box for d in a), dtype=torch.float64)
+        want[:, 0] *= 1.1
+        want[:, 1] += 0.05
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+        for d in b:  # outline and floor position follow the refined box
+            ref = box_outline(cam, torch.tensor(d.box, dtype=torch.float64)[None])[0].numpy()
+            assert np.allclose(d.outline[:-1], ref, atol=1e-3)
+    assert refined.net_evals == plain.net_evals + 12
+
+
 class OracleOnTruth:
     """The greedy IoU oracle acting in the detector's ground-truth-free env through a twin env with the truth."""
 

@@ -101,7 +101,11 @@ def test_checkpoint_values_name_files_or_shipped_agents(trained, tmp_path):
         pretrained_path("nobody")
 
 
-@pytest.mark.parametrize("name", sorted(PRETRAINED))
+AGENTS = sorted(n for n, entry in PRETRAINED.items() if entry.get("kind", "agent") == "agent")
+REFINERS = sorted(n for n, entry in PRETRAINED.items() if entry.get("kind") == "refiner")
+
+
+@pytest.mark.parametrize("name", AGENTS)
 def test_shipped_agents_are_weights_only_and_say_how_they_were_made(name):
     path = pretrained_path(name)
     assert path.stat().st_size < 8 * 2**20
@@ -150,3 +154,35 @@ def test_detect_with_the_shipped_agent_finds_rendered_people(tmp_path):
             iou = box_iou(camera.to("cpu", torch.float64), boxes[:, None], people[None])
             found += int((iou.max(0).values >= 0.5).any())
     assert found >= 4, f"the shipped agent found {found} of 6 rendered people"
+
+
+@pytest.mark.parametrize("name", REFINERS)
+def test_the_shipped_refiner_brings_boxes_closer_to_rendered_people(name):
+    """Boxes drawn around the people of scenes it never saw (the renderer's truth): refined, they sit nearer."""
+    from omnidrl.data.render import RenderConfig, SceneRenderer, synthetic_camera
+    from omnidrl.geometry import box_iou
+    from omnidrl.refine import Refiner, RefineSettings, perturb_boxes
+
+    path = pretrained_path(name)
+    raw = torch.load(path, weights_only=True)
+    assert raw["network"]["class"] == "omnidrl.refine:BoxRefiner" and path.stat().st_size < 4 * 2**20
+    assert f"--seed {raw['run']['seed']}" in PRETRAINED[name]["command"] and raw["run"]["recipe"] == "refine_boxes"
+    camera = synthetic_camera()
+    renderer = SceneRenderer(camera, RenderConfig())
+    images, boxes, owner = [], [], []
+    for k in range(4):  # seeds far from synth-921's
+        scene = renderer.render(20_000_000 + k)
+        images.append(scene.image)
+        for p in scene.people:
+            boxes.append(p.box)
+            owner.append(k)
+    images = torch.stack(images)
+    truth = torch.tensor(boxes, dtype=torch.float32)
+    env = OmniDetectionEnv(camera, images, torch.zeros(len(images), 1, 5), torch.zeros(len(images), 1, dtype=torch.bool),
+                           mode="eval", num_envs=1)
+    start = perturb_boxes(truth, RefineSettings(), torch.Generator().manual_seed(1))
+    refined = Refiner.load(path).refine(env, start, torch.tensor(owner))
+    iou = lambda b: torch.stack([box_iou(camera.to(dtype=torch.float64), b[i].double(), truth[i].double())  # noqa: E731
+                                 for i in range(len(b))])
+    assert iou(refined).mean() > iou(start).mean() + 0.1
+    assert (refined[:, 0] - truth[:, 0]).abs().mean() < 0.6 * (start[:, 0] - truth[:, 0]).abs().mean()

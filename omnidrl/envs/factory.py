@@ -53,14 +53,32 @@ def _single_camera(dataset, kind: str):
 
 
 def make_env(dataset, config: Config, *, kind: str = "omni", mode: str = "train", num_envs: int | None = None,
-             device: str | torch.device = "cpu", seed: int = 0, unwarper=None, images: torch.Tensor | None = None) -> BoxSearchEnv:
+             device: str | torch.device = "cpu", seed: int = 0, unwarper=None, images: torch.Tensor | None = None,
+             oracle_labels: bool = False) -> BoxSearchEnv:
     """An environment over ``dataset`` (an :class:`omnidrl.data.OmniDataset`).
 
     ``kind``: ``"omni"`` (:class:`OmniDetectionEnv`, over all the dataset's cameras, each
     image with its own), ``"image"`` (Caicedo on the distorted image, "SotA") or
     ``"panorama"`` (Caicedo on the unwarped panorama, "SotAU"; needs ``unwarper``); those two
     need a dataset of one camera. ``images``: the dataset's images if already loaded.
+    ``oracle_labels``: the environment in a TorchRL ``TransformedEnv`` whose
+    :class:`~omnidrl.envs.oracle.OracleLabels` adds the greedy oracle's labels (climbing to
+    ``config.expert.expert_trigger_iou``) to every observation; the base environment's
+    attributes stay readable through it.
     """
+    env = _make_env(dataset, config, kind=kind, mode=mode, num_envs=num_envs, device=device, seed=seed, unwarper=unwarper,
+                    images=images)
+    if not oracle_labels:
+        return env
+    from torchrl.envs import TransformedEnv
+
+    from .oracle import OracleLabels
+
+    return TransformedEnv(env, OracleLabels(trigger_iou=config.expert.expert_trigger_iou or None))
+
+
+def _make_env(dataset, config: Config, *, kind: str, mode: str, num_envs: int | None, device, seed: int, unwarper,
+              images: torch.Tensor | None) -> BoxSearchEnv:
     if kind not in ENV_KINDS:
         raise ValueError(f"kind must be one of {ENV_KINDS}, got {kind!r}")
     common = dict(num_envs=num_envs or config.env.num_envs, mode=mode, train_start=config.env.train_start, device=device,
@@ -86,7 +104,8 @@ class EnvFactory:
     """A picklable recipe for an environment: what multi-process collectors need.
 
     Calling it loads the dataset by name or path (cached datasets load quickly), takes
-    ``split`` and builds the environment with :func:`make_env`.
+    ``split`` and builds the environment with :func:`make_env` (``oracle_labels``: with the
+    oracle's labels in its observations, so a collector in another process carries them).
     """
 
     data: str
@@ -97,6 +116,7 @@ class EnvFactory:
     num_envs: int | None = None
     device: str = "cpu"
     seed: int = 0
+    oracle_labels: bool = False
 
     def __call__(self) -> BoxSearchEnv:
         from ..data import get_dataset
@@ -105,7 +125,7 @@ class EnvFactory:
         dataset = get_dataset(self.data, progress=False).split(self.split)
         unwarper = Unwarper(_single_camera(dataset, self.kind)) if self.kind == "panorama" else None
         return make_env(dataset, self.config, kind=self.kind, mode=self.mode, num_envs=self.num_envs,
-                        device=self.device, seed=self.seed, unwarper=unwarper)
+                        device=self.device, seed=self.seed, unwarper=unwarper, oracle_labels=self.oracle_labels)
 
 
 def first_images(dataset, n: int):

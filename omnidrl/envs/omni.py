@@ -342,17 +342,23 @@ class OmniDetectionEnv(BoxSearchEnv):
         iou = inter / (area_box + area_gt - inter).clamp_min(1e-12)
         return iou, inter / area_gt.clamp_min(1e-12)
 
-    def crop(self, box: Tensor, images: Tensor, slots: Tensor | None = None,
-             image_idx: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    def crop(self, box: Tensor, images: Tensor, slots: Tensor | None = None, image_idx: Tensor | None = None, *,
+             size: int | None = None, context: float | None = None, mode: str | None = None,
+             grid: int | None = None) -> tuple[Tensor, Tensor]:
         """See :meth:`BoxSearchEnv.crop`; with several cameras, ``image_idx`` (n,) names each box's
-        dataset image (whose camera projects it)."""
-        s = self.crop_size
+        dataset image (whose camera projects it). ``size``, ``context``, ``mode`` and ``grid`` replace
+        the environment's crop size, context, mode and ``crop_grid`` for this call (a second model's crops, such as
+        :class:`omnidrl.refine.BoxRefiner`'s)."""
+        s = self.crop_size if size is None else int(size)
+        c = self.crop_context if context is None else float(context)
+        mode = self.crop_mode if mode is None else mode
+        if mode not in ("enclosing", "rectified"):
+            raise ValueError(f"crop mode must be 'enclosing' or 'rectified', got {mode!r}")
         if self.camera_index is not None and image_idx is None:
             raise ValueError("with several cameras, crop needs the dataset image (image_idx) of each box")
         pick = lambda t, r: t if r is None else t[r]  # noqa: E731
         bounds = self._per_camera(image_idx, lambda cam, r: box_image_bounds(cam, pick(box, r)))
-        c = self.crop_context
-        if self.crop_mode == "enclosing":
+        if mode == "enclosing":
             u0, v0 = bounds[:, 0], bounds[:, 1]
             u1 = torch.maximum(bounds[:, 2], u0 + 1)
             v1 = torch.maximum(bounds[:, 3], v0 + 1)
@@ -362,7 +368,8 @@ class OmniDetectionEnv(BoxSearchEnv):
             return crop_rectangles(images, torch.stack((u0, v0, u1, v1), -1), s, slots, self.crop_backend), bounds
         # rectified: rows from the top edge down, columns from the β+ side (viewer's left) to β−
         corners = box_corners(box)  # (N, 4, 3): x1, x2, x3, x4
-        g = self.crop_grid if 0 < self.crop_grid < s else s  # points projected per side
+        lattice = self.crop_grid if grid is None else check_crop_grid(grid)
+        g = lattice if 0 < lattice < s else s  # points projected per side
         t = torch.linspace(-c, 1 + c, g, device=box.device)
         top_left, top_right = corners[:, 3], corners[:, 2]
         bottom_left, bottom_right = corners[:, 1], corners[:, 0]

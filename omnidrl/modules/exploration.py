@@ -29,6 +29,23 @@ class _Annealed(TensorDictModuleBase):
         """Advance the annealing by ``frames`` steps (call once per collected batch)."""
         self.num_steps += int(frames)
 
+    # a collector in another process receives a pickled copy; torch's shared-memory pickling of a generator's
+    # state fails there ("unable to resize file"), so the generator travels as its device and state bytes
+    def __getstate__(self):
+        state = dict(super().__getstate__())
+        g = state.get("generator")
+        if isinstance(g, torch.Generator):
+            state["generator"] = ("torch.Generator", str(g.device), g.get_state().numpy().tobytes())
+        return state
+
+    def __setstate__(self, state):
+        g = state.get("generator")
+        if isinstance(g, tuple) and g and g[0] == "torch.Generator":
+            generator = torch.Generator(device=g[1])
+            generator.set_state(torch.frombuffer(bytearray(g[2]), dtype=torch.uint8))
+            state = {**state, "generator": generator}
+        super().__setstate__(state)
+
 
 class BoltzmannExploration(_Annealed):
     """Sample ``action`` from softmax(Q / T) over ``action_value``; T anneals linearly.
@@ -138,7 +155,10 @@ class GuidedExploration(_Annealed):
         if exploration_type() not in (ExplorationType.RANDOM, None) or p <= 0:
             return tensordict
         action = tensordict.get(self.action_key)
-        value = tensordict.get(self.expert_value_key)  # (..., 9): IoU after each move, then the current IoU
+        value = tensordict.get(self.expert_value_key, None)  # (..., 9): IoU after each move, then the current IoU
+        if value is None:
+            raise KeyError(f"GuidedExploration reads the oracle's labels {self.expert_value_key!r}, which this tensordict "
+                           "lacks: build the environment with make_env(..., oracle_labels=True) (omnidrl.envs.OracleLabels)")
         current = value[..., -1:]
         positive = torch.cat((value[..., :-1] > current + 1e-4, current >= self.iou_threshold), dim=-1)
         expert = tensordict.get(self.expert_action_key).to(torch.float32)
