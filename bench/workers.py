@@ -1,6 +1,6 @@
 """Collection that scales: frames/s and updates/s of the training loop with K collector processes.
 
-    python bench/workers.py                          # quick's training, 12,000 frames, K = 1 and 2
+    python bench/workers.py                          # quick's training, 10,000 frames, K = 1 and 2
     python bench/workers.py --workers 1 2 4 --frames 20000
     python bench/workers.py --collector ray --workers 2   # TorchRL's Ray collector on a local cluster
 
@@ -8,7 +8,8 @@ Runs ``recipes/multitask_ddqn.py`` (``--preset``, oracle aids on: guided explora
 margin loss read the environment's :class:`omnidrl.envs.OracleLabels`) for ``--frames`` frames
 with each K, one torch thread per process, and reads the loop's throughput from its
 ``metrics.json``: frames per second spent waiting for the collector (``frames_per_s``) and
-updates per second spent updating (``updates_per_s``), and the wall-clock of the loop. Every
+updates per second spent updating (``updates_per_s``), and the wall-clock of the loop (the
+final evaluation runs on 6 test images only). Every
 process shares this machine's cores: K workers plus the learner. Prints a Markdown table and
 writes it with the raw numbers to ``--out``.
 """
@@ -31,20 +32,20 @@ def main(argv=None) -> None:
     p.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     p.add_argument("--collector", choices=("multiprocess", "ray"), default="multiprocess")
     p.add_argument("--preset", default="quick")
-    p.add_argument("--frames", type=int, default=12_000)
+    p.add_argument("--frames", type=int, default=10_000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="logs/bench-workers")
     args = p.parse_args(argv)
     if min(args.workers) < 1 or args.frames < 1:
         p.error("--workers and --frames must be >= 1")
-    out = Path(args.out)
+    out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     for k in args.workers:
         run = out / f"{args.collector}-k{k}"
         cmd = [sys.executable, str(REPO / "recipes/multitask_ddqn.py"), "--preset", args.preset, "--frames", str(args.frames),
                "--workers", str(k), "--collector", args.collector, "--seed", str(args.seed), "--threads", "1",
-               "--set", "eval_every=0", "--out", str(run), "--overwrite", "--no-progress", "--no-record"]
+               "--set", "eval_every=0", "--eval-images", "6", "--out", str(run), "--overwrite", "--no-progress"]
         print("$", " ".join(cmd), flush=True)
         subprocess.run(cmd, check=True, cwd=REPO, env={**os.environ, "OMP_NUM_THREADS": "1"})
         m = json.loads((run / "metrics.json").read_text())
