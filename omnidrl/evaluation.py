@@ -270,7 +270,7 @@ def evaluate(
     pairs, rank = select_pairs(scores, select_threshold if scorer is not None else None)
     res = run_pairs(env, policy, pairs, progress=progress, on_step=on_step)
     if refiner is not None:
-        res["box"], res["iou"], res["target_box"] = refiner.refine_runs(env, pairs[:, 0], res["box"], res["triggered"])
+        res = refiner.refine_runs(env, pairs[:, 0], res)
     elapsed = time.perf_counter() - start
     records = RunRecords(
         image_index=pairs[:, 0],

@@ -282,21 +282,22 @@ class Refiner:
                 out[s : s + chunk] = decode_offsets(b, offsets)
         return out
 
-    def refine_runs(self, env, image_index: Tensor, box: Tensor, triggered: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """The runs' final boxes with the triggered ones refined, and their IoU with (and box of) the
-        person each now overlaps most: ``(box, iou, target_box)``, for an evaluation env's records."""
-        box = box.clone()
-        rows = triggered.nonzero().flatten()
+    def refine_runs(self, env, image_index: Tensor, runs: dict[str, Tensor]) -> dict[str, Tensor]:
+        """:func:`~omnidrl.evaluation.run_pairs`' results with every triggered run's ``box`` refined,
+        and its ``iou`` and ``target_box`` those of the person the refined box now overlaps most."""
+        rows = runs["triggered"].nonzero().flatten()
         if rows.numel() == 0:
-            iou, target = env.image_overlap(box, image_index)[0].new_zeros(box.shape[0]), box.clone()
-            return box, iou, target
-        box[rows] = self.refine(env, box[rows].to(env.device), image_index[rows].to(env.device)).to(box)
-        iou_all, _ = env.image_overlap(box.to(env.device), image_index.to(env.device))
-        valid = env.data_valid[image_index.to(env.device)]
-        iou_all = torch.where(valid, iou_all, torch.full_like(iou_all, -1.0))
-        best, who = iou_all.max(-1)
-        target = env.data_boxes[image_index.to(env.device), who]
-        return box, best.clamp_min(0).cpu(), target.cpu()
+            return runs
+        dev = env.device
+        img = image_index[rows].to(dev)
+        box = self.refine(env, runs["box"][rows].to(dev), img)
+        iou, _ = env.image_overlap(box, img)
+        best, who = torch.where(env.data_valid[img], iou, torch.full_like(iou, -1.0)).max(-1)
+        out = {k: v.clone() for k, v in runs.items()}
+        out["box"][rows] = box.cpu().to(out["box"].dtype)
+        out["iou"][rows] = best.clamp_min(0).cpu()
+        out["target_box"][rows] = env.data_boxes[img, who].cpu()
+        return out
 
     # ------------------------------------------------------------------ files
     def save(self, path: str | os.PathLike, *, run: dict[str, Any]) -> None:

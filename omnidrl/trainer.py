@@ -167,19 +167,13 @@ def ray_collector(factories: list, policy, *, frames_per_batch: int, total_frame
     It joins the Ray cluster ``$RAY_ADDRESS`` names (``ray start --head`` on one machine,
     ``ray start --address HEAD:6379`` on the others), else starts a local one for the run. Every
     node needs the dataset (a built-in one renders itself into each node's cache on first use; a
-    folder must be at the same path everywhere). Needs ``pip install "omnidrl[distributed]"``.
+    folder must be at the same path everywhere). Needs Ray (``pip install "omnidrl[distributed]"``;
+    :class:`Trainer` checks for it when it is built).
     """
     import os
 
-    try:
-        from torchrl.collectors.distributed import RayCollector
-    except ImportError as exc:  # torchrl imports ray lazily; a missing ray surfaces here or at init
-        raise ValueError(f"the ray collector needs Ray: pip install 'omnidrl[distributed]' ({exc})") from None
-    try:
-        import ray  # noqa: F401
-    except ImportError:
-        raise ValueError("the ray collector needs Ray: pip install 'omnidrl[distributed]'") from None
     from tensordict import TensorDict
+    from torchrl.collectors.distributed import RayCollector
     from torchrl.collectors.weight_update import RayWeightUpdater
 
     class ObjectStoreWeights(RayWeightUpdater):
@@ -323,6 +317,11 @@ class Trainer:
 
         if self.collector not in COLLECTORS:
             raise ValueError(f"collector must be one of {COLLECTORS}, got {self.collector!r}")
+        if self.collector == "ray":  # before anything runs: a missing Ray is a one-line error, not one at collection
+            try:
+                import ray  # noqa: F401
+            except ImportError:
+                raise ValueError("--collector ray needs Ray: pip install 'omnidrl[distributed]'") from None
         remote = self._remote = self.workers > 1 or self.collector == "ray"
         if remote and any(isinstance(m, GreedyIoUPolicy) for m in self.policy.modules()):
             raise ValueError("with workers > 1 the oracle cannot be a policy module (it reads the environment of this "

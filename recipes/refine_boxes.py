@@ -49,6 +49,8 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     if min(args.samples, args.updates, args.batch_size, args.iterations) < 1 or args.lr <= 0:
         p.error("--samples, --updates, --batch-size and --iterations must be >= 1 and --lr > 0")
+    if args.crop_size < 36 or not 0 <= args.context <= 1:
+        p.error(f"--crop-size must be >= 36 and --context in [0, 1], got {args.crop_size} and {args.context}")
     if args.threads:
         torch.set_num_threads(args.threads)
     show = not args.no_progress
