@@ -8,7 +8,8 @@ Scenes of the default renderer (the robot's catadioptric camera, 640 Ã— 640, 2â€
 furniture so that the people fit) with exactly N people each, seeds of their own (not any
 dataset's). Every frame is searched by :class:`omnidrl.detect.Detector` with each budget of
 ``--rounds`` (a frame is searched again while its last round found someone new), one torch
-thread, frames in batches of ``--batch``. People seen less than ``--min-visible`` (hidden by
+thread, frames in batches of ``--batch``, with ``recipes/detect.py``'s defaults otherwise (the
+shipped refiner of a shipped agent, three rings of starts, three slots a frame). People seen less than ``--min-visible`` (hidden by
 others or by furniture) are left out of the truth, so a detection of one counts as a false
 positive: a conservative reading of precision. Prints a Markdown table and writes it with the
 raw numbers to ``--out``.
@@ -47,9 +48,12 @@ def main(argv=None) -> None:
     from omnidrl.detect import DETECT_MAX_STEPS, Detector
     from omnidrl.evaluation import multi_person_metrics
     from omnidrl.geometry import box_iou
-    from omnidrl.pretrained import resolve_checkpoint
+    from omnidrl.pretrained import companion_refiner, resolve_checkpoint
+    from omnidrl.refine import Refiner
 
     checkpoint = resolve_checkpoint(args.checkpoint)
+    refiner = companion_refiner(checkpoint)  # recipes/detect.py's defaults: --refiner auto, the rings of starts, the slots
+    refiner = Refiner.load(refiner) if refiner is not None else None
     camera = synthetic_camera(640)
     iou_camera = camera.to("cpu", torch.float64)
     rows, raw = [], []
@@ -60,8 +64,7 @@ def main(argv=None) -> None:
         truth = [torch.tensor([q.box for q in s.people if q.visible >= args.min_visible], dtype=torch.float64).reshape(-1, 5)
                  for s in scenes]
         for rounds in args.rounds:
-            detector = Detector.from_checkpoint(checkpoint, camera, rounds=rounds, num_envs=min(64, 6 * args.batch),
-                                                max_steps=DETECT_MAX_STEPS)
+            detector = Detector.from_checkpoint(checkpoint, camera, rounds=rounds, max_steps=DETECT_MAX_STEPS, refiner=refiner)
             detector.detect(frames[:1])  # warm-up
             detector.net_evals = 0
             results, start = [], time.perf_counter()

@@ -2,13 +2,14 @@
 
     python bench/speed.py --checkpoint logs/paper/ours-s0/checkpoint.pt     # about 10 minutes on 1 core
     python bench/speed.py --quick                                           # a check that it runs
-    python bench/speed.py --checkpoint catadioptric --detect-only --images 24  # detection speed and its overhead
+    python bench/speed.py --checkpoint catadioptric --detect-only --images 48  # detection speed and its overhead
 
 0. **Detection** as ``recipes/detect.py`` runs it (the shipped agent by name, or a checkpoint):
    frames/s, network evaluations per frame, the time spent inside the networks' own forward
    passes for those evaluations and the overhead ratio (the search's time over that), with the
    rectified crop's sampling positions interpolated from a 22 × 22 projected lattice (the
-   detector's default) and projected at every pixel (as in training).
+   detector's default) for ``--detect-batches`` frames searched at once (1: a live camera), and
+   projected at every pixel (as in training) at the recipe's default batch.
 
 On the same freshly rendered scenes (one person each, ``synthetic_camera`` of each size):
 
@@ -112,18 +113,32 @@ class Timed:
             self.seconds += time.perf_counter() - start
 
 
-def detection_rate(scenes: Scenes, checkpoint, crop_grid: int, batch: int = 8) -> dict:
+def time_forward(module: torch.nn.Module) -> dict:
+    """``{"seconds": ...}``: the time spent inside ``module``'s forward passes from now on (hooks)."""
+    clock = {"seconds": 0.0, "start": 0.0}
+    module.register_forward_pre_hook(lambda m, args: clock.__setitem__("start", time.perf_counter()))
+    module.register_forward_hook(lambda m, args, out: clock.__setitem__("seconds", clock["seconds"] + time.perf_counter() - clock["start"]))
+    return clock
+
+
+def detection_rate(scenes: Scenes, checkpoint, crop_grid: int, batch: int | None = None) -> dict:
     """``recipes/detect.py``'s search (:class:`omnidrl.detect.Detector`, its defaults) over the scenes: frames/s,
     network evaluations per frame, and the overhead: the search's time over the time spent inside the networks'
-    own forward passes (the Q-network and the classifier) for the same evaluations."""
-    from omnidrl.detect import DETECT_MAX_STEPS, Detector
+    own forward passes (the Q-network, the classifier and the refiner) for the same evaluations."""
+    from omnidrl.detect import DETECT_BATCH, DETECT_MAX_STEPS, Detector
     from omnidrl.evaluation import multi_person_metrics
     from omnidrl.geometry import box_iou
 
-    detector = Detector.from_checkpoint(checkpoint, scenes.camera, crop_grid=crop_grid, num_envs=min(64, 6 * batch),
-                                        max_steps=DETECT_MAX_STEPS)
+    from omnidrl.pretrained import companion_refiner
+    from omnidrl.refine import Refiner
+
+    batch = batch or DETECT_BATCH
+    refiner = companion_refiner(checkpoint)  # recipes/detect.py's --refiner auto
+    detector = Detector.from_checkpoint(checkpoint, scenes.camera, crop_grid=crop_grid, max_steps=DETECT_MAX_STEPS,
+                                        refiner=Refiner.load(refiner) if refiner is not None else None)
     detector.detect(scenes.images[:1])  # warm-up
     detector.policy, detector.scorer = Timed(detector.policy), Timed(detector.scorer) if detector.scorer else None
+    refining = time_forward(detector.refiner.net) if detector.refiner is not None else {"seconds": 0.0}
     detector.net_evals = 0
     results, start = [], time.perf_counter()
     for i in range(0, len(scenes), batch):
@@ -131,7 +146,7 @@ def detection_rate(scenes: Scenes, checkpoint, crop_grid: int, batch: int = 8) -
             results.append((torch.tensor([d.box for d in dets], dtype=torch.float64).reshape(-1, 5),
                             torch.tensor([d.score for d in dets], dtype=torch.float64)))
     total = time.perf_counter() - start
-    network = detector.policy.seconds + (detector.scorer.seconds if detector.scorer else 0.0)
+    network = detector.policy.seconds + (detector.scorer.seconds if detector.scorer else 0.0) + refining["seconds"]
     cam = scenes.camera.to("cpu", torch.float64)
     truth = [scenes.gt[k][scenes.valid[k]].to(torch.float64) for k in range(len(scenes))]
     m = multi_person_metrics(results, truth, lambda a, b: box_iou(cam, a, b))
@@ -203,6 +218,7 @@ def main(argv=None) -> dict:
     p.add_argument("--batches", type=int, nargs="+", default=[16, 64, 256])
     p.add_argument("--env-steps", type=int, default=30)
     p.add_argument("--exhaustive-images", type=int, default=3, help="the exhaustive search is slow: images it times")
+    p.add_argument("--detect-batches", type=int, nargs="+", default=[1, 8, 24], help="detection: frames searched at once")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", type=Path, default=REPO / "logs" / "speed")
     p.add_argument("--quick", action="store_true", help="3 scenes, sizes 480 and 640, batches 16 and 64")
@@ -210,6 +226,7 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     if args.quick:
         args.images, args.sizes, args.batches, args.env_steps, args.exhaustive_images = 3, [480, 640], [16, 64], 5, 1
+        args.detect_batches = [1, 3]
     torch.set_num_threads(args.threads)
     preset, weights, agent_name = load_agent(args.checkpoint)
     result: dict = {"agent": agent_name, "threads": args.threads, "machine": platform.platform(), "torch": torch.__version__,
@@ -219,14 +236,18 @@ def main(argv=None) -> dict:
     scenes = {640: Scenes(640, args.images)}
     text = []
     if weights is not None:
-        detection = {g: detection_rate(scenes[640], weights, g) for g in (22, 0)}
+        from omnidrl.detect import DETECT_BATCH
+
+        runs = [(22, b) for b in args.detect_batches] + [(0, DETECT_BATCH)]
+        detection = {f"{g}/{b}": {"crop_grid": g, "batch": b, **detection_rate(scenes[640], weights, g, b)} for g, b in runs}
         result["detection_640"] = detection
-        rows = [[f"{g} × {g}" if g else "every pixel", f"{d['frames_per_s']:.2f}", f"{d['ms_per_frame']:.0f}", f"{d['net_evals_per_frame']:.0f}",
-                 f"{d['network_ms_per_frame']:.0f}", f"{d['overhead']:.2f}×", f"{d['recall']:.3f}", f"{d['ap50']:.3f}"]
-                for g, d in detection.items()]
-        text += ["**Detection (`recipes/detect.py`'s search, batches of 8 frames), 640×640**", "",
-                 md_table(["crop lattice projected", "frames/s", "ms / frame", "network evaluations / frame", "network ms / frame",
-                           "overhead (search / network)", "recall", "AP50"], rows), ""]
+        rows = [[f"{d['crop_grid']} × {d['crop_grid']}" if d["crop_grid"] else "every pixel", str(d["batch"]), f"{d['frames_per_s']:.2f}",
+                 f"{d['ms_per_frame']:.0f}", f"{d['net_evals_per_frame']:.0f}", f"{d['network_ms_per_frame']:.0f}", f"{d['overhead']:.2f}×",
+                 f"{d['recall']:.3f}", f"{d['ap50']:.3f}"]
+                for d in detection.values()]
+        text += [f"**Detection (`recipes/detect.py`'s search; its default batch is {DETECT_BATCH} frames), 640×640**", "",
+                 md_table(["crop lattice projected", "frames a batch", "frames/s", "ms / frame", "network evaluations / frame",
+                           "network ms / frame", "overhead (search / network)", "recall", "AP50"], rows), ""]
     if args.detect_only:
         md = "\n".join(text + [f"Agent: {agent_name}; {args.images} scenes; torch threads {args.threads}; {result['machine']}."])
         args.out.mkdir(parents=True, exist_ok=True)

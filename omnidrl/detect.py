@@ -3,7 +3,9 @@
 :class:`Detector` runs a trained agent on a batch of frames (no ground truth):
 
 1. **Starts.** The K start boxes of :class:`~omnidrl.envs.OmniDetectionEnv` (six in the
-   paper) are scored by the classification branch (multi-task agents); the agent runs from
+   paper; :meth:`Detector.from_checkpoint` adds rings of them further out, at 2 and 3 times
+   the agent's start distance, :func:`detect_start_rings`) are scored by the classification
+   branch (multi-task agents); the agent runs from
    every start scored at least ``select_threshold`` (in the first round, also from each
    frame's best start, as the paper's test protocol does). Agents without a classifier run
    from every start.
@@ -16,7 +18,7 @@
    already kept detection exceeds ``merge_iou`` is a duplicate and dropped.
 5. **Inhibition of return.** The region of every new detection is blacked out and steps 1–4
    run again on the frames where the round found someone new (a detection scoring at least
-   ``select_threshold``), looking for the people it missed: a frame's search goes on while it
+   ``continue_score``), looking for the people it missed: a frame's search goes on while it
    finds people, so there is no cap on people per frame, only the budget ``rounds`` (at most
    that many rounds).
 
@@ -49,9 +51,31 @@ from .geometry import box_iou, box_mask_windowed, box_outline
 # the step limit of each run in recipes/detect.py (the agents train with 100): on synth-multi's test split the shipped
 # agent's AP50 is 0.820 at 40 steps against 0.830 at 100, at twice the frames per second (docs/results.md)
 DETECT_MAX_STEPS = 40
+# frames recipes/detect.py searches at once from files and videos (live sources: 1): every environment step and
+# network call is shared by all runs of a batch, so larger batches amortise their fixed cost (docs/results.md)
+DETECT_BATCH = 24
+# start distances of the detector's search, in multiples of an agent's single training start distance: people stand
+# anywhere up to the room's walls, and a second and third ring of starts reach those the agent does not walk to
+# from the first in 40 steps (AP50 0.80 -> 0.91 on synth-multi's train frames with the shipped agent and refiner)
+DETECT_RINGS = (1.0, 2.0, 3.0)
 
-__all__ = ["DETECT_MAX_STEPS", "Detection", "Detector", "read_frames", "resolve_device", "coco_results", "draw_detections", "IMAGE_SUFFIXES",
-           "VIDEO_SUFFIXES", "FrameError"]
+
+def detect_start_rings(trained: float | tuple[float, ...]) -> tuple[float, ...]:
+    """The detector's rings of start distances for an agent trained with the start distance(s)
+    ``trained``: a single distance ρ0 gives ``DETECT_RINGS`` times ρ0 (1, 2, 3 ρ0); an agent
+    trained with several rings searches from its own."""
+    rings = (float(trained),) if isinstance(trained, (int, float)) else tuple(float(r) for r in trained)
+    return tuple(r * rings[0] for r in DETECT_RINGS) if len(rings) == 1 else rings
+
+
+def detect_slots(frames: int) -> int:
+    """Environment slots for a batch of ``frames``: three per frame (most frames run one to three starts at
+    once), at most 64."""
+    return max(1, min(64, 3 * int(frames)))
+
+
+__all__ = ["DETECT_MAX_STEPS", "DETECT_BATCH", "DETECT_RINGS", "detect_start_rings", "detect_slots", "Detection", "Detector",
+           "read_frames", "resolve_device", "coco_results", "draw_detections", "IMAGE_SUFFIXES", "VIDEO_SUFFIXES", "FrameError"]
 
 
 def resolve_device(device: str) -> str:
@@ -116,11 +140,14 @@ class Detector:
         env_options: keyword arguments of :class:`~omnidrl.envs.OmniDetectionEnv` the agent
             was trained with (crop_size, crop_mode, history_length, box_features, max_steps).
         select_threshold: a start runs when its score is at least this.
+        continue_score: a frame is searched again (up to ``rounds``) while its last round found
+            someone new: a detection scoring at least this.
         merge_iou: proposals overlapping a kept detection by more than this are duplicates.
         rounds: the most searches per frame (with inhibition of return between them), >= 1; a
             frame is searched again only while its last round found someone new.
         min_score: proposals scoring below this are dropped.
-        num_envs: environment slots (runs searched at once).
+        num_envs: environment slots (runs searched at once); None: three per frame of the
+            batch, at most 64 (:func:`detect_slots`).
         crop_grid: rectified crops are sampled at positions interpolated from a ``crop_grid``
             × ``crop_grid`` lattice projected through the camera (see
             :class:`~omnidrl.envs.OmniDetectionEnv`; 0: every pixel projected, as in training).
@@ -139,10 +166,11 @@ class Detector:
         *,
         env_options: dict | None = None,
         select_threshold: float = 0.5,
+        continue_score: float = 0.5,
         merge_iou: float = 0.3,
         rounds: int = 8,
         min_score: float = 0.0,
-        num_envs: int = 64,
+        num_envs: int | None = None,
         crop_grid: int = 22,
         skip_idle: bool = True,
         refiner=None,
@@ -150,20 +178,22 @@ class Detector:
     ) -> None:
         if int(rounds) != rounds or rounds < 1:
             raise ValueError(f"rounds must be an integer >= 1, got {rounds!r}")
-        for name, value in (("select_threshold", select_threshold), ("merge_iou", merge_iou), ("min_score", min_score)):
+        for name, value in (("select_threshold", select_threshold), ("continue_score", continue_score), ("merge_iou", merge_iou),
+                            ("min_score", min_score)):
             if not (isinstance(value, (int, float)) and 0.0 <= value <= 1.0):
                 raise ValueError(f"{name} must be a number in [0, 1], got {value!r}")
-        if int(num_envs) != num_envs or num_envs < 1:
-            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        if num_envs is not None and (int(num_envs) != num_envs or num_envs < 1):
+            raise ValueError(f"num_envs must be a positive integer or None, got {num_envs!r}")
         self.camera = camera
         self.policy = policy
         self.scorer = scorer
         self.env_options = dict(env_options or {})
         self.select_threshold = float(select_threshold)
+        self.continue_score = float(continue_score)
         self.merge_iou = float(merge_iou)
         self.rounds = int(rounds)
         self.min_score = float(min_score)
-        self.num_envs = int(num_envs)
+        self.num_envs = None if num_envs is None else int(num_envs)
         self.crop_grid = check_crop_grid(crop_grid)
         self.skip_idle = bool(skip_idle)
         self.refiner = refiner
@@ -174,9 +204,12 @@ class Detector:
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, camera, *, device: str | torch.device = "cpu",
-                        max_steps: int | None = None, **kwargs) -> "Detector":
+                        max_steps: int | None = None, start_rings: str | tuple[float, ...] | None = "auto",
+                        **kwargs) -> "Detector":
         """The agent of a training recipe's ``checkpoint.pt`` with its crop and episode settings
-        (``max_steps``: another limit on each run's steps than the one it was trained with).
+        (``max_steps``: another limit on each run's steps than the one it was trained with;
+        ``start_rings``: the start distances, metres, of the rings of starts searched: ``"auto"``
+        :func:`detect_start_rings` of the agent's, None the agent's own).
 
         Raises :class:`FileNotFoundError` for a missing file and :class:`ValueError` naming the
         file for one that is not a weights-only checkpoint, was trained on another environment,
@@ -196,6 +229,13 @@ class Detector:
             if int(max_steps) != max_steps or max_steps < 1:
                 raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
             options["max_steps"] = int(max_steps)
+        if start_rings == "auto":
+            options["start_rho"] = detect_start_rings(options.get("start_rho", 1.0))
+        elif start_rings is not None:
+            rings = tuple(float(r) for r in start_rings)
+            if not rings or not all(math.isfinite(r) and r > 0 for r in rings):
+                raise ValueError(f"start_rings must be positive distances (metres), 'auto' or None, got {start_rings!r}")
+            options["start_rho"] = rings
         detector = cls(camera, None, None, env_options=options, device=device, **kwargs)
         probe = detector._env(torch.zeros(1, 3, camera.height, camera.width, dtype=torch.uint8))
         agent, _ = Agent.load(path, probe, device=detector.device)
@@ -209,7 +249,7 @@ class Detector:
         b = frames.shape[0]
         return OmniDetectionEnv(
             self.camera, frames, torch.zeros(b, 1, 5), torch.zeros(b, 1, dtype=torch.bool), mode="eval",
-            num_envs=self.num_envs, device=self.device, crop_grid=self.crop_grid, share_images=True, **self.env_options,
+            num_envs=self.num_envs or detect_slots(b), device=self.device, crop_grid=self.crop_grid, share_images=True, **self.env_options,
         )
 
     def _pairs(self, scores: Tensor, first_round: bool) -> Tensor:
@@ -251,9 +291,9 @@ class Detector:
         found: list[list[Detection]] = [[] for _ in range(b)]
         kept_boxes: list[list[Tensor]] = [[] for _ in range(b)]
         active = torch.ones(b, dtype=torch.bool)  # frames still searched: the last round found someone new there
+        env = self._env(frames)  # one environment for every round: inhibition of return blacks out its images
         for r in range(self.rounds):
             live = active.nonzero().flatten()
-            env = self._env(frames)
             scores = score_starts(env, self.scorer, images=live)
             if self.scorer is not None:
                 self.net_evals += live.numel() * env.num_starts
@@ -268,7 +308,7 @@ class Detector:
                 break
             boxes, images = res["box"][hit], pairs[hit, 0]
             if self.refiner is not None:  # the refined boxes are the proposals from here on
-                boxes = self.refiner.refine(env, boxes.to(env.device), images.to(env.device)).cpu()
+                boxes = self.refiner.refine(env, boxes.to(env.device), images.to(env.device), images=env.float_images()).cpu()
                 self.net_evals += boxes.shape[0] * self.refiner.iterations
             score = self._proposal_scores(env, boxes, images, res["confidence"][hit])
             active = torch.zeros(b, dtype=torch.bool)
@@ -284,10 +324,9 @@ class Detector:
                 kept_boxes[img].append(box)
                 outline = box_outline(self._iou_camera, box[None])[0].numpy()
                 found[img].append(Detection(tuple(float(v) for v in box), s, np.concatenate((outline, outline[:1])), r))
-                active[img] |= s >= self.select_threshold  # someone new, as sure as a start must be to be searched
+                active[img] |= s >= self.continue_score  # someone new
                 if r + 1 < self.rounds:  # inhibition of return: the next round does not see this person
-                    mask = box_mask_windowed(self._iou_camera, box).to(frames.device)
-                    frames[img][:, mask] = 0
+                    env.black_out(img, box_mask_windowed(self._iou_camera, box))
             if not active.any():
                 break
         for dets in found:

@@ -21,7 +21,7 @@ from typing import Any
 from .checkpoint import CheckpointError, load_checkpoint
 from .io import atomic_write
 
-__all__ = ["PRETRAINED", "DEFAULT_AGENT", "AGENTS_DIR", "pretrained_path", "resolve_checkpoint", "export_agent"]
+__all__ = ["PRETRAINED", "DEFAULT_AGENT", "AGENTS_DIR", "pretrained_path", "resolve_checkpoint", "companion_refiner", "export_agent"]
 
 AGENTS_DIR = Path(__file__).resolve().parent / "agents"
 
@@ -31,6 +31,7 @@ PRETRAINED: dict[str, dict[str, str]] = {
         "file": "catadioptric.pt",
         "camera": "catadioptric (unified model) at robot height, looking up at its mirror",
         "command": "python recipes/multitask_ddqn.py --preset quick --set augment=photometric --seed 0",
+        "refiner": "catadioptric-refiner",  # what recipes/detect.py --refiner auto adds to this agent
     },
     # a box refiner (omnidrl.refine), not an agent: evaluate.py / detect.py --refiner catadioptric-refiner
     "catadioptric-refiner": {
@@ -63,6 +64,16 @@ def resolve_checkpoint(value: str | os.PathLike | None) -> Path:
     if str(value) in PRETRAINED:
         return pretrained_path(str(value))
     raise FileNotFoundError(f"checkpoint not found: {path} (nor is it a shipped agent: {', '.join(sorted(PRETRAINED))})")
+
+
+def companion_refiner(checkpoint: str | os.PathLike) -> Path | None:
+    """The shipped refiner that goes with ``checkpoint`` when it is a shipped agent that names one
+    (its :data:`PRETRAINED` entry's ``"refiner"``), else None (a user's own agent: no guess)."""
+    path = Path(checkpoint).resolve()
+    for entry in PRETRAINED.values():
+        if "refiner" in entry and path == (AGENTS_DIR / entry["file"]).resolve():
+            return pretrained_path(entry["refiner"])
+    return None
 
 
 def export_agent(checkpoint: str | os.PathLike, out: str | os.PathLike, *, overwrite: bool = False,

@@ -152,12 +152,15 @@ def crop_boxes(env, box: Tensor, image_idx: Tensor, size: int, context: float, i
     uint8 or float, in its place), with ``context`` around each box; ``grid`` points a side are
     projected through the camera and the rest interpolated (the env's ``crop_grid``).
 
-    Only the images the boxes lie on are converted to float, so the memory used is that of
-    the batch, not of the dataset.
+    Float images are read in place; of uint8 ones only the images the boxes lie on are
+    converted to float, so the memory used is that of the batch, not of the dataset.
     """
     source = env.data_images if images is None else images
-    used, slots = torch.unique(image_idx, return_inverse=True)
-    floats = source[used.to(source.device)].to(torch.float32)
+    if source.dtype == torch.float32:
+        floats, slots = source, image_idx.to(source.device)
+    else:
+        used, slots = torch.unique(image_idx, return_inverse=True)
+        floats = source[used.to(source.device)].to(torch.float32)
     crops, _ = env.crop(box, floats, slots, image_idx, size=size, context=context, mode="rectified", grid=grid)
     return crops.clamp_(0, 255).add_(0.5).to(torch.uint8)
 

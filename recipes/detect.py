@@ -29,12 +29,12 @@ from tqdm.auto import tqdm
 
 from omnidrl.camera import CalibrationError
 from omnidrl.cli import user_errors
-from omnidrl.detect import DETECT_MAX_STEPS, Detector, FrameError, coco_results, draw_detections, read_frames, resolve_device
+from omnidrl.detect import DETECT_BATCH, DETECT_MAX_STEPS, Detector, FrameError, coco_results, draw_detections, read_frames, resolve_device
 from omnidrl.evaluation import multi_person_metrics
 from omnidrl.geometry import box_iou
 from omnidrl.logging import RerunLogger, detection_blueprint
 from omnidrl.ocam import load_camera
-from omnidrl.pretrained import DEFAULT_AGENT, PRETRAINED, resolve_checkpoint
+from omnidrl.pretrained import DEFAULT_AGENT, PRETRAINED, companion_refiner, resolve_checkpoint
 from omnidrl.rbox import load_rbox_annotations, score_against_rboxes
 from omnidrl.run import check_writable_folder
 from omnidrl.io import write_json
@@ -58,15 +58,23 @@ def parse_args(argv) -> argparse.Namespace:
                         "frames matched by file name")
     p.add_argument("--out", default=None, help="output folder (default logs/detect-<input name>-<hash of its path>)")
     p.add_argument("--overwrite", action="store_true", help="replace the results already in --out")
-    p.add_argument("--batch", type=int, default=8, help="frames searched at once")
+    p.add_argument("--batch", type=int, default=None, help=f"frames searched at once (default {DETECT_BATCH}; 1 for a camera "
+                   "or stream, so each frame is answered as it comes); larger batches share each step's fixed cost")
     p.add_argument("--rounds", type=int, default=8, help="the most searches per frame, with inhibition of return between "
                    "them; a frame is searched again only while its last round found someone new")
     p.add_argument("--max-steps", type=int, default=DETECT_MAX_STEPS, help="the most steps of one run (the agents "
                    "train with 100); fewer is faster, at some recall (docs/results.md)")
-    p.add_argument("--refiner", default=None, help="a box refiner (recipes/refine_boxes.py's refiner.pt, or a shipped "
-                   "one's name) correcting every detection's world box; default: none")
+    p.add_argument("--refiner", default="auto", help="a box refiner (recipes/refine_boxes.py's refiner.pt, or a shipped "
+                   "one's name) correcting every detection's world box; 'auto' (default): the shipped refiner of a shipped "
+                   "agent that has one, none for other agents; 'none': no refiner")
+    p.add_argument("--start-rings", nargs="+", default=["auto"], metavar="RHO",
+                   help="start distances (metres) of the rings of starts searched; 'auto' (default): 1, 2 and 3 times an "
+                        "agent's single training start distance (its own rings if it trained with several); 'agent': the "
+                        "agent's own")
     p.add_argument("--merge-iou", type=float, default=0.3, help="proposals overlapping a detection more than this are merged")
     p.add_argument("--select-threshold", type=float, default=0.5, help="classifier score a start needs to be searched")
+    p.add_argument("--continue-score", type=float, default=0.5, help="a frame is searched again while its last round found "
+                   "a detection scoring at least this")
     p.add_argument("--min-score", type=float, default=0.0, help="drop detections scoring below this")
     p.add_argument("--device", default="cpu", help="cpu, cuda, ... or auto (CUDA when available)")
     p.add_argument("--save-images", action="store_true", help="also write every frame with its detections to <out>/frames/")
@@ -79,6 +87,8 @@ def parse_args(argv) -> argparse.Namespace:
     args = p.parse_args(argv)
     if args.input and not args.calibration:
         p.error("--input needs --calibration (the camera's calibration file)")
+    if args.batch is None:
+        args.batch = 1 if args.input and (args.input.isdigit() or "://" in args.input) else DETECT_BATCH
     for name in ("batch", "rounds"):
         if getattr(args, name) < 1:
             p.error(f"--{name} must be >= 1")
@@ -88,6 +98,15 @@ def parse_args(argv) -> argparse.Namespace:
         p.error("--images and --threads must be >= 0")
     if not (0 < args.scale <= 4):
         p.error(f"--scale must be in (0, 4], got {args.scale}")
+    if args.start_rings in (["auto"], ["agent"]):
+        args.start_rings = "auto" if args.start_rings == ["auto"] else None
+    else:
+        try:
+            args.start_rings = tuple(float(r) for r in args.start_rings)
+        except ValueError:
+            p.error(f"--start-rings takes distances in metres, 'auto' or 'agent', got {' '.join(args.start_rings)}")
+        if not all(0 < r < 100 for r in args.start_rings):
+            p.error(f"--start-rings: distances must lie in (0, 100) metres, got {' '.join(map(str, args.start_rings))}")
     if args.rbox_annotations and not args.input:
         p.error("--rbox-annotations goes with --input (the annotated frames)")
     return args
@@ -159,12 +178,14 @@ def main(argv=None) -> dict:
             frames, total = ((name, frame, 0) for name, frame in read_frames(args.input)), None
         if args.rbox_annotations:
             rboxes = {Path(a.file_name).name: a for a in load_rbox_annotations(args.rbox_annotations)}
-        refiner = Refiner.load(resolve_checkpoint(args.refiner), device=args.device) if args.refiner else None
+        refiner_path = (companion_refiner(checkpoint) if args.refiner == "auto" else
+                        None if args.refiner == "none" else resolve_checkpoint(args.refiner))
+        refiner = Refiner.load(refiner_path, device=args.device) if refiner_path is not None else None
         search_cameras = [c.scaled(args.scale) if args.scale != 1 else c for c in cameras]
         # one detector per camera (a dataset may have a calibration per image), all with the checkpoint's agent
         detectors = [Detector.from_checkpoint(checkpoint, c, device=args.device, rounds=args.rounds, max_steps=args.max_steps,
-                                              merge_iou=args.merge_iou, select_threshold=args.select_threshold,
-                                              min_score=args.min_score, num_envs=min(64, 6 * args.batch), refiner=refiner)
+                                              merge_iou=args.merge_iou, select_threshold=args.select_threshold, continue_score=args.continue_score,
+                                              min_score=args.min_score, refiner=refiner, start_rings=args.start_rings)
                      for c in search_cameras]
     except (FileNotFoundError, ValueError, CalibrationError) as exc:  # (CheckpointError is a ValueError)
         sys.exit(f"error: {exc}")
@@ -253,9 +274,10 @@ def main(argv=None) -> dict:
     elapsed = time.perf_counter() - start
     metrics = {"frames": done, "failed_frames": failed, "detections": people, "seconds": elapsed,
                "frames_per_s": done / elapsed if elapsed else 0.0, "net_evals_per_frame": sum(d.net_evals for d in detectors) / max(done, 1),
-               "checkpoint": str(checkpoint), "refiner": args.refiner, "input": args.input or f"{args.data}:{args.split}", "device": args.device,
+               "checkpoint": str(checkpoint), "refiner": None if refiner_path is None else str(refiner_path),
+               "start_rings": list(detectors[0].env_options["start_rho"]), "input": args.input or f"{args.data}:{args.split}", "device": args.device,
                "batch": args.batch, "rounds": args.rounds, "max_steps": detectors[0].env_options.get("max_steps"),
-               "merge_iou": args.merge_iou}
+               "merge_iou": args.merge_iou, "select_threshold": args.select_threshold, "continue_score": args.continue_score}
     if truth is not None and done:
         scored = multi_person_metrics(results, scored_truth, result_iou, iou_threshold=0.5)
         metrics.update(scored)

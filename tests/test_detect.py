@@ -125,7 +125,7 @@ class ShiftOutwards:
     def __init__(self):
         self.seen = []
 
-    def refine(self, env, box, image_idx):
+    def refine(self, env, box, image_idx, images=None):
         self.seen.append((box.clone(), image_idx.clone()))
         out = box.clone()
         out[:, 0] *= 1.1
@@ -198,6 +198,19 @@ def test_detector_finds_several_people_with_an_oracle_policy(cam):
     assert m["recall"] == 1.0  # every person is found, and once only (duplicates merged)
     assert m["precision"] == 1.0 and len(found[2]) == 0
     assert det.net_evals > 0
+
+
+def test_detector_slots_follow_the_batch(cam):
+    """By default a batch of B frames is searched with min(64, 3 B) slots; an explicit count is kept."""
+    from omnidrl.detect import detect_slots
+
+    assert [detect_slots(b) for b in (1, 2, 16, 21, 22, 100)] == [3, 6, 48, 63, 64, 64]
+    det = Detector(cam, TriggerAtOnce(), None, env_options={"crop_size": 16})
+    assert det._env(torch.zeros(5, 3, SIZE, SIZE, dtype=torch.uint8)).num_envs == 15
+    fixed = Detector(cam, TriggerAtOnce(), None, env_options={"crop_size": 16}, num_envs=7)
+    assert fixed._env(torch.zeros(5, 3, SIZE, SIZE, dtype=torch.uint8)).num_envs == 7
+    with pytest.raises(ValueError, match="num_envs"):
+        Detector(cam, TriggerAtOnce(), num_envs=0)
 
 
 def test_detector_rejects_bad_frames(cam):
@@ -275,6 +288,24 @@ def test_detector_keeps_the_checkpoints_episode_rules(workspace, cam):
     assert "action_mask" in detector.policy.in_keys
 
 
+def test_detector_start_rings(workspace, cam):
+    """'auto' searches rings at 1, 2 and 3 times an agent's one start distance; None the agent's own; or as given."""
+    from omnidrl.detect import detect_start_rings
+
+    assert detect_start_rings(1.0) == (1.0, 2.0, 3.0) and detect_start_rings(1.5) == (1.5, 3.0, 4.5)
+    assert detect_start_rings((1.0, 2.2)) == (1.0, 2.2)  # trained with several rings: its own
+    rho0 = torch.load(workspace / "multitask-omni.pt", weights_only=True)["config"]["env"]["start_rho"]
+    rho0 = float(rho0[0] if isinstance(rho0, (list, tuple)) else rho0)
+    frame = torch.zeros(1, 3, SIZE, SIZE, dtype=torch.uint8)
+    for rings, want in (("auto", (rho0, 2 * rho0, 3 * rho0)), (None, (rho0,)), ((0.8, 1.9), (0.8, 1.9))):
+        env = Detector.from_checkpoint(workspace / "multitask-omni.pt", cam, start_rings=rings)._env(frame)
+        starts = env.test_starts()
+        assert starts.shape[0] == 6 * len(want)  # one ring of the agent's six starts per distance
+        assert sorted(set(round(float(r), 5) for r in starts[:, 0])) == pytest.approx(sorted(want))
+    with pytest.raises(ValueError, match="start_rings"):
+        Detector.from_checkpoint(workspace / "multitask-omni.pt", cam, start_rings=(1.0, -2.0))
+
+
 def run_detect(*args):
     sys.path.insert(0, str(REPO / "recipes"))
     try:
@@ -282,6 +313,27 @@ def run_detect(*args):
     finally:
         sys.path.pop(0)
     return recipe.main([str(a) for a in args] + ["--no-progress"])
+
+
+def test_detect_recipe_batches_files_and_answers_live_frames_one_by_one():
+    from omnidrl.detect import DETECT_BATCH
+
+    sys.path.insert(0, str(REPO / "recipes"))
+    try:
+        import detect as recipe
+    finally:
+        sys.path.pop(0)
+    base = ["--calibration", "c.yaml"]
+    assert recipe.parse_args(["--input", "frames/", *base]).batch == DETECT_BATCH
+    assert recipe.parse_args(["--input", "0", *base]).batch == 1  # a camera
+    assert recipe.parse_args(["--input", "rtsp://cam/stream", *base]).batch == 1
+    assert recipe.parse_args(["--input", "0", "--batch", "4", *base]).batch == 4
+    assert recipe.parse_args(["--input", "0", *base]).start_rings == "auto"
+    assert recipe.parse_args(["--input", "0", "--start-rings", "agent", *base]).start_rings is None
+    assert recipe.parse_args(["--input", "0", "--start-rings", "1", "2.5", *base]).start_rings == (1.0, 2.5)
+    for bad in (["x"], ["0"], ["nan"], ["1", "200"]):
+        with pytest.raises(SystemExit):
+            recipe.parse_args(["--input", "0", "--start-rings", *bad, *base])
 
 
 def test_detect_recipe_on_a_folder(workspace):
@@ -309,6 +361,9 @@ def test_detect_recipe_on_a_dataset_scores_against_its_people(workspace, cam):
     m = run_detect("--checkpoint", workspace / "dqn-omni.pt", "--data", workspace / "data", "--out", workspace / "out-data", "--no-record")
     assert m["people"] == 3 and m["images"] == 2 and 0 <= m["ap50"] <= 1
     assert not (workspace / "out-data" / "detections.rrd").exists()
+    from omnidrl.detect import DETECT_BATCH
+
+    assert json.loads((workspace / "out-data" / "metrics.json").read_text())["batch"] == DETECT_BATCH  # files: batched
 
 
 @pytest.mark.parametrize(

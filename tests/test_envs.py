@@ -233,6 +233,49 @@ def test_crop_rectangles_matches_kornia_crop_and_resize():
     assert torch.allclose(c[0, :, 0, 0], images[0, :, 5, 10]) and torch.allclose(c[0, :, -1, -1], images[0, :, 25, 30])
 
 
+@pytest.mark.parametrize("backend", ["kornia", "torch"])
+def test_sample_grid_by_slot_reads_each_rows_image(backend):
+    """Rows reading one image are sampled in one call on a tall grid: every row equals
+    torch's grid_sample of its own image and grid, called alone."""
+    from omnidrl.envs.base import sample_grid
+
+    g = torch.Generator().manual_seed(1)
+    images = torch.rand(5, 3, 40, 50, generator=g) * 255
+    grid = torch.rand(12, 7, 9, 2, generator=g) * 2.2 - 1.1  # some samples outside: zeros
+    for slots in (torch.tensor([3, 1, 3, 0, 0, 0, 4, 1, 3, 2, 2, 3]), torch.arange(5).flip(0)):
+        n = slots.numel()
+        got = sample_grid(images, grid[:n], slots, backend)
+        for i, s in enumerate(slots.tolist()):
+            alone = torch.nn.functional.grid_sample(images[s : s + 1], grid[i : i + 1], mode="bilinear", padding_mode="zeros",
+                                                    align_corners=True)
+            torch.testing.assert_close(got[i : i + 1], alone, rtol=0, atol=1e-4)
+    assert sample_grid(images, grid[:0], torch.zeros(0, dtype=torch.long), backend).shape == (0, 3, 7, 9)
+
+
+def test_black_out_is_an_environment_built_on_the_blacked_out_image(cam):
+    """After ``black_out(i, mask)`` every observation equals that of an env built on the
+    image with those pixels set to 0 by hand; bad arguments are refused naming them."""
+    box = (2.0, 0.3, 0.0, 0.8, 1.8)
+    images, gt, valid = dataset(cam, [(PERSON,), (PERSON,)])
+    mask = box_mask(cam, torch.tensor(PERSON, dtype=F64))
+    by_hand = images.clone()
+    by_hand[1][:, mask] = 0
+    for share in (True, False):
+        env = start_env(cam, box, people=[(PERSON,), (PERSON,)], images=images.clone(), num_envs=2, share_images=share,
+                        crop_mode="rectified")
+        ref = start_env(cam, box, people=[(PERSON,), (PERSON,)], images=by_hand, num_envs=2, share_images=share,
+                        crop_mode="rectified")
+        before = env.reset()
+        env.black_out(1, mask)
+        after, want = env.reset(), ref.reset()
+        assert torch.equal(after["pixels"], want["pixels"]) and torch.equal(env.images, ref.images)
+        assert not torch.equal(before["pixels"][1], after["pixels"][1]) and torch.equal(before["pixels"][0], after["pixels"][0])
+        with pytest.raises(ValueError, match="image must be an index"):
+            env.black_out(2, mask)
+        with pytest.raises(ValueError, match="mask must be bool"):
+            env.black_out(0, mask[:-1])
+
+
 class FixedActions:
     """A policy playing a fixed sequence of action indices (the same in every slot)."""
 

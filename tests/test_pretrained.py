@@ -145,7 +145,13 @@ def test_detect_with_the_shipped_agent_finds_rendered_people(tmp_path):
     recipe.main(["--input", str(tmp_path / "frames"), "--calibration", str(tmp_path / "calibration.yaml"),
                  "--out", str(tmp_path / "out"), "--no-progress", "--no-record", "--threads", "1"])
     lines = [json.loads(line) for line in (tmp_path / "out" / "detections.jsonl").read_text().splitlines()]
-    assert json.loads((tmp_path / "out" / "metrics.json").read_text())["checkpoint"] == str(pretrained_path())
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert metrics["checkpoint"] == str(pretrained_path())
+    # the defaults: the shipped agent's own refiner, and rings of starts at 1, 2 and 3 times its training start distance
+    assert metrics["refiner"] == str(pretrained_path(PRETRAINED[DEFAULT_AGENT]["refiner"]))
+    rho0 = torch.load(pretrained_path(), weights_only=True)["config"]["env"]["start_rho"]
+    rho0 = float(rho0[0] if isinstance(rho0, (list, tuple)) else rho0)
+    assert metrics["start_rings"] == pytest.approx([rho0, 2 * rho0, 3 * rho0])
     found = 0
     for line, people in zip(sorted(lines, key=lambda ln: ln["frame"]), truth):
         boxes = torch.tensor([[d["rho"], d["beta"], d.get("z", 0.0), d["width"], d["height"]] for d in line["detections"]],
@@ -154,6 +160,16 @@ def test_detect_with_the_shipped_agent_finds_rendered_people(tmp_path):
             iou = box_iou(camera.to("cpu", torch.float64), boxes[:, None], people[None])
             found += int((iou.max(0).values >= 0.5).any())
     assert found >= 4, f"the shipped agent found {found} of 6 rendered people"
+
+
+def test_companion_refiners_are_shipped_refiners_and_only_for_shipped_agents(trained):
+    from omnidrl.pretrained import companion_refiner
+
+    for name, entry in PRETRAINED.items():
+        if "refiner" in entry:
+            assert PRETRAINED[entry["refiner"]]["kind"] == "refiner"
+            assert companion_refiner(pretrained_path(name)) == pretrained_path(entry["refiner"])
+    assert companion_refiner(trained) is None  # a user's own agent: no guess
 
 
 @pytest.mark.parametrize("name", REFINERS)

@@ -103,6 +103,22 @@ def test_crop_overrides_match_an_env_built_with_them(cam):
         env.crop(box, images, idx, idx, mode="fisheye")
 
 
+def test_crops_of_float_images_are_those_of_the_uint8_images(cam):
+    """crop_boxes reads float images in place and converts uint8 ones: the same crops, and the
+    same as the env's own crop of the whole batch."""
+    from omnidrl.refine import crop_boxes
+
+    people = random_people(3, 2)
+    env = painted_env(cam, people)
+    box = torch.tensor(people + people[:1], dtype=torch.float32)
+    idx = torch.tensor([0, 1, 2, 0])
+    from_uint8 = crop_boxes(env, box, idx, 40, 0.25)
+    from_float = crop_boxes(env, box, idx, 40, 0.25, images=env.data_images.to(torch.float32))
+    assert from_uint8.dtype == torch.uint8 and torch.equal(from_uint8, from_float)
+    direct, _ = env.crop(box, env.data_images[idx].to(torch.float32), None, idx, size=40, context=0.25, mode="rectified", grid=16)
+    assert torch.equal(from_uint8, direct.clamp(0, 255).add(0.5).to(torch.uint8))
+
+
 def test_samples_lead_back_to_their_person(cam):
     people = random_people(6, 2)
     env = painted_env(cam, people)

@@ -231,6 +231,26 @@ class BoxSearchEnv(EnvBase):
         """(M, 3, H, W) float32: the dataset's images (the shared copy with ``share_images``)."""
         return self._shared_float if self.share_images else self.data_images.to(torch.float32)
 
+    def black_out(self, image: int, mask: Tensor) -> None:
+        """Black out the pixels ``mask`` (H, W) bool of dataset image ``image``, in place (its
+        float copy too, with ``share_images``): every observation from the next one on sees
+        them black (without ``share_images``: every slot loaded with the image from its next
+        reset on). The detector's inhibition of return between rounds, in one environment.
+        """
+        if not 0 <= int(image) < self.data_images.shape[0]:
+            raise ValueError(f"image must be an index into the {self.data_images.shape[0]} images, got {image}")
+        if mask.shape != self.data_images.shape[-2:] or mask.dtype != torch.bool:
+            raise ValueError(f"mask must be bool {tuple(self.data_images.shape[-2:])}, got {mask.dtype} {tuple(mask.shape)}")
+        mask = mask.to(self.device)
+        rows, cols = mask.any(1).nonzero(), mask.any(0).nonzero()
+        if rows.numel():  # only the window holding the mask is touched (a person is a few thousand pixels of a frame)
+            window = (slice(None), slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1))
+            part = mask[window[1:]]
+            self.data_images[image][window].masked_fill_(part, 0)  # (h, w) broadcast over the channels
+            if self._shared_float is not None:
+                self._shared_float[image][window].masked_fill_(part, 0.0)
+        self._images_stale |= (self.image_index == image).cpu()
+
     # ------------------------------------------------------------------ subclass hooks
     @property
     def num_starts(self) -> int:
@@ -604,16 +624,27 @@ def sample_grid(images: Tensor, grid: Tensor, slots: Tensor | None = None, backe
     same numbers (kornia's remap of a normalised grid is a grid_sample).
 
     Without ``slots``, ``images`` is (n, C, H, W), one per grid. With ``slots`` (n,), grid
-    ``i`` samples ``images[slots[i]]``: one call per slot on a view, because gathering the
-    slots' images into a batch would copy every one of them (4.9 MB for a 640×640 image)
-    to read a few thousand pixels.
+    ``i`` samples ``images[slots[i]]``: one call per distinct image on a view, because
+    gathering the slots' images into a batch would copy every one of them (4.9 MB for a
+    640×640 image) to read a few thousand pixels. The grids of rows reading one image are
+    stacked into one tall grid (every sample is computed on its own, so the numbers are
+    those of one call per row).
     """
     _check_backend(backend)
     if slots is None:
         return _remap(images, grid, backend)
-    if slots.numel() == 0:
-        return images.new_zeros(0, images.shape[1], *grid.shape[1:3])
-    return torch.cat([_remap(images[s : s + 1], grid[i : i + 1], backend) for i, s in enumerate(slots.tolist())])
+    n, h, w = grid.shape[:3]
+    if n == 0:
+        return images.new_zeros(0, images.shape[1], h, w)
+    distinct, inverse = torch.unique(slots, return_inverse=True)
+    if distinct.numel() == n:  # every row its own image
+        return torch.cat([_remap(images[s : s + 1], grid[i : i + 1], backend) for i, s in enumerate(slots.tolist())])
+    out = images.new_empty(n, images.shape[1], h, w)
+    for k, s in enumerate(distinct.tolist()):
+        rows = (inverse == k).nonzero().flatten()
+        tall = grid[rows].reshape(1, rows.numel() * h, w, 2)
+        out[rows] = _remap(images[s : s + 1], tall, backend).reshape(images.shape[1], rows.numel(), h, w).transpose(0, 1)
+    return out
 
 
 def crop_rectangles(images: Tensor, rects: Tensor, size: int, slots: Tensor | None = None, backend: str = "kornia") -> Tensor:
