@@ -36,6 +36,8 @@ def main(argv=None) -> dict:
     p.add_argument("--size", type=int, default=640, help="search frames resized to this width")
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--select-threshold", type=float, default=0.5)
+    p.add_argument("--refiner", default="auto", help="recipes/detect.py's --refiner (a refiner file, a shipped one's name, "
+                   "'auto' or 'none')")
     p.add_argument("--draw", type=int, default=3, help="frames to draw with detections and annotations")
     p.add_argument("--out", default=None)
     p.add_argument("--threads", type=int, default=1)
@@ -67,7 +69,7 @@ def main(argv=None) -> dict:
     metrics = detect.main(["--checkpoint", args.checkpoint, "--input", str(root / "images"), "--calibration", str(calibration),
                            "--scale", str(args.size / width), "--rbox-annotations", str(root / "annotations.json"),
                            "--out", str(out / "detect"), "--overwrite", "--rounds", str(args.rounds),
-                           "--select-threshold", str(args.select_threshold), "--no-record", "--no-progress",
+                           "--select-threshold", str(args.select_threshold), "--refiner", args.refiner, "--no-record", "--no-progress",
                            "--threads", str(args.threads)])
     r = metrics["rbox"]
     print(f"{root.name}: {int(r['images'])} frames, {int(r['people'])} people: precision {r['precision']:.3f}, recall "
@@ -87,7 +89,7 @@ def main(argv=None) -> dict:
         small = cv2.resize(frame, (1024, int(1024 * frame.shape[0] / frame.shape[1])), interpolation=cv2.INTER_AREA)
         cv2.imwrite(str(out / f"{Path(name).stem}-detections.png"), small)
     summary = {**r, "lens": args.lens, "fov": args.fov, "height": args.height, "size": args.size, "rounds": args.rounds,
-               "checkpoint": args.checkpoint}
+               "checkpoint": args.checkpoint, "refiner": metrics.get("refiner")}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 
