@@ -178,9 +178,10 @@ def main(argv=None) -> dict:
             frames, total = ((name, frame, 0) for name, frame in read_frames(args.input)), None
         if args.rbox_annotations:
             rboxes = {Path(a.file_name).name: a for a in load_rbox_annotations(args.rbox_annotations)}
-        refiner_path = (companion_refiner(checkpoint) if args.refiner == "auto" else
-                        None if args.refiner == "none" else resolve_checkpoint(args.refiner))
-        refiner = Refiner.load(refiner_path, device=args.device) if refiner_path is not None else None
+        with user_errors("--refiner: "):
+            refiner_path = (companion_refiner(checkpoint) if args.refiner == "auto" else
+                            None if args.refiner == "none" else resolve_checkpoint(args.refiner))
+            refiner = Refiner.load(refiner_path, device=args.device) if refiner_path is not None else None
         search_cameras = [c.scaled(args.scale) if args.scale != 1 else c for c in cameras]
         # one detector per camera (a dataset may have a calibration per image), all with the checkpoint's agent
         detectors = [Detector.from_checkpoint(checkpoint, c, device=args.device, rounds=args.rounds, max_steps=args.max_steps,

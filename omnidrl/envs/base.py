@@ -637,8 +637,6 @@ def sample_grid(images: Tensor, grid: Tensor, slots: Tensor | None = None, backe
     if n == 0:
         return images.new_zeros(0, images.shape[1], h, w)
     distinct, inverse = torch.unique(slots, return_inverse=True)
-    if distinct.numel() == n:  # every row its own image
-        return torch.cat([_remap(images[s : s + 1], grid[i : i + 1], backend) for i, s in enumerate(slots.tolist())])
     out = images.new_empty(n, images.shape[1], h, w)
     for k, s in enumerate(distinct.tolist()):
         rows = (inverse == k).nonzero().flatten()
