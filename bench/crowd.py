@@ -42,7 +42,9 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     if args.quick:
         args.people, args.frames, args.rounds = [1, 5], 2, [args.rounds[-1]]
-    torch.set_num_threads(args.threads)
+    from omnidrl.detect import set_threads
+
+    set_threads(args.threads)
 
     from omnidrl.data.render import RenderConfig, SceneRenderer, synthetic_camera
     from omnidrl.detect import DETECT_MAX_STEPS, Detector

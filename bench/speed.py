@@ -227,7 +227,9 @@ def main(argv=None) -> dict:
     if args.quick:
         args.images, args.sizes, args.batches, args.env_steps, args.exhaustive_images = 3, [480, 640], [16, 64], 5, 1
         args.detect_batches = [1, 3]
-    torch.set_num_threads(args.threads)
+    from omnidrl.detect import set_threads
+
+    set_threads(args.threads)
     preset, weights, agent_name = load_agent(args.checkpoint)
     result: dict = {"agent": agent_name, "threads": args.threads, "machine": platform.platform(), "torch": torch.__version__,
                     "images_per_size": args.images, "crop_size": preset.env.crop_size}

@@ -44,6 +44,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 
 from .envs import OmniDetectionEnv
+from .envs.base import CROP_BACKENDS, as_pixels
 from .envs.omni import check_crop_grid
 from .evaluation import run_pairs, score_starts
 from .geometry import box_iou, box_mask_windowed, box_outline
@@ -58,6 +59,10 @@ DETECT_BATCH = 24
 # anywhere up to the room's walls, and a second and third ring of starts reach those the agent does not walk to
 # from the first in 40 steps (AP50 0.80 -> 0.91 on synth-multi's train frames with the shipped agent and refiner)
 DETECT_RINGS = (1.0, 2.0, 3.0)
+# how the detector resamples its crops on the CPU: OpenCV's remap of the uint8 frames, 2-3 times faster than the
+# float grid_sample the agents train with and a fraction of a grey level from it on average (docs/results.md); on a
+# GPU the agent's own
+DETECT_CROP_BACKEND = "opencv"
 
 
 def detect_start_rings(trained: float | tuple[float, ...]) -> tuple[float, ...]:
@@ -74,8 +79,18 @@ def detect_slots(frames: int) -> int:
     return max(1, min(64, 3 * int(frames)))
 
 
-__all__ = ["DETECT_MAX_STEPS", "DETECT_BATCH", "DETECT_RINGS", "detect_start_rings", "detect_slots", "Detection", "Detector",
-           "read_frames", "resolve_device", "coco_results", "draw_detections", "IMAGE_SUFFIXES", "VIDEO_SUFFIXES", "FrameError"]
+__all__ = ["DETECT_MAX_STEPS", "DETECT_BATCH", "DETECT_RINGS", "DETECT_CROP_BACKEND", "detect_start_rings", "detect_slots", "Detection", "Detector",
+           "read_frames", "resolve_device", "set_threads", "coco_results", "draw_detections", "IMAGE_SUFFIXES", "VIDEO_SUFFIXES", "FrameError"]
+
+
+def set_threads(threads: int) -> None:
+    """Run torch's CPU operations and OpenCV's (the detector's crops) on ``threads`` threads each."""
+    import cv2
+
+    if int(threads) != threads or threads < 1:
+        raise ValueError(f"threads must be a positive integer, got {threads!r}")
+    torch.set_num_threads(int(threads))
+    cv2.setNumThreads(int(threads))
 
 
 def resolve_device(device: str) -> str:
@@ -156,6 +171,9 @@ class Detector:
             batch (the greedy IoU oracle) needs False.
         refiner: a :class:`~omnidrl.refine.Refiner` that corrects every triggered box before
             it is scored, merged and reported (None: the agent's boxes as they are).
+        crop_backend: how crops are resampled (see :func:`~omnidrl.envs.base.sample_grid`):
+            ``"auto"``: ``DETECT_CROP_BACKEND`` (OpenCV) on the CPU, the agent's own elsewhere;
+            or ``"opencv"``, ``"kornia"``, ``"torch"``.
     """
 
     def __init__(
@@ -174,6 +192,7 @@ class Detector:
         crop_grid: int = 22,
         skip_idle: bool = True,
         refiner=None,
+        crop_backend: str = "auto",
         device: str | torch.device = "cpu",
     ) -> None:
         if int(rounds) != rounds or rounds < 1:
@@ -198,6 +217,13 @@ class Detector:
         self.skip_idle = bool(skip_idle)
         self.refiner = refiner
         self.device = torch.device(device)
+        if crop_backend == "auto":
+            crop_backend = DETECT_CROP_BACKEND if self.device.type == "cpu" else self.env_options.get("crop_backend", "kornia")
+        if crop_backend not in CROP_BACKENDS:
+            raise ValueError(f"crop_backend must be 'auto' or one of {CROP_BACKENDS}, got {crop_backend!r}")
+        if crop_backend == "opencv" and self.device.type != "cpu":
+            raise ValueError(f"crop_backend 'opencv' runs on the CPU only, got device {device!r}")
+        self.crop_backend = crop_backend
         self._iou_camera = camera.to("cpu", torch.float64)
         self.net_evals = 0  # policy and classifier forward passes (per crop) so far
         self.config: dict = {}
@@ -247,9 +273,11 @@ class Detector:
     # ------------------------------------------------------------------ pieces
     def _env(self, frames: Tensor) -> OmniDetectionEnv:
         b = frames.shape[0]
+        options = {**self.env_options, "crop_backend": self.crop_backend}
         return OmniDetectionEnv(
             self.camera, frames, torch.zeros(b, 1, 5), torch.zeros(b, 1, dtype=torch.bool), mode="eval",
-            num_envs=self.num_envs or detect_slots(b), device=self.device, crop_grid=self.crop_grid, share_images=True, **self.env_options,
+            num_envs=self.num_envs or detect_slots(b), device=self.device, crop_grid=self.crop_grid, share_images=True,
+            crop_bounds=False, **options,
         )
 
     def _pairs(self, scores: Tensor, first_round: bool) -> Tensor:
@@ -267,12 +295,36 @@ class Detector:
     def _proposal_scores(self, env: OmniDetectionEnv, boxes: Tensor, images: Tensor, confidence: Tensor) -> Tensor:
         if self.scorer is None:
             return torch.sigmoid(confidence.nan_to_num(0.0))
-        frames = env.float_images()
         idx = images.to(env.device)
-        crops, _ = env.crop(boxes.to(env.device, torch.float32), frames, idx, idx)
-        td = TensorDict({"pixels": crops.clamp_(0, 255).add_(0.5).to(torch.uint8)}, batch_size=[boxes.shape[0]], device=env.device)
+        crops, _ = env.crop(boxes.to(env.device, torch.float32), env.crop_images(), idx, idx)
+        td = TensorDict({"pixels": as_pixels(crops)}, batch_size=[boxes.shape[0]], device=env.device)
         self.net_evals += boxes.shape[0]
         return self.scorer(td).reshape(-1).float().cpu()
+
+    def _overlaps(self, boxes: Tensor, rects: Tensor, images: Tensor, order: Tensor, kept_boxes: list[list[Tensor]],
+                  kept_rects: list[list[Tensor]]) -> dict[int, list[tuple[int, float]]]:
+        """For each proposal i (boxes (n, 5) float64 on frames ``images``, ranked by ``order``), the IoUs with the
+        proposals ranked before it and the detections kept in earlier rounds (as ``-1 - k``, k counting those)
+        on its frame, measured in one call: ``{i: [(j, iou), ...]}``. Only pairs whose outline rectangles
+        ``rects`` (pixels, a little wider than the outlines) meet are measured: regions apart overlap by nothing."""
+        n = boxes.shape[0]
+        prior = [(img, box, rect) for img in images.unique().tolist() for box, rect in zip(kept_boxes[img], kept_rects[img])]
+        pool_boxes = torch.cat([boxes, *(box[None] for _, box, _ in prior)])
+        pool_rects = torch.cat([rects, *(rect[None] for _, _, rect in prior)])
+        pool_images = torch.cat([images, torch.tensor([img for img, _, _ in prior], dtype=images.dtype)])
+        rank = torch.empty(n, dtype=torch.long)
+        rank[order] = torch.arange(n)
+        pool_rank = torch.cat([rank, torch.full((len(prior),), -1, dtype=torch.long)])  # earlier rounds rank first
+        meet = ((pool_rects[None, :, 0] <= rects[:, None, 2]) & (rects[:, None, 0] <= pool_rects[None, :, 2])
+                & (pool_rects[None, :, 1] <= rects[:, None, 3]) & (rects[:, None, 1] <= pool_rects[None, :, 3]))
+        pairs = meet & (images[:, None] == pool_images[None, :]) & (pool_rank[None, :] < rank[:, None])
+        ii, jj = pairs.nonzero(as_tuple=True)
+        out: dict[int, list[tuple[int, float]]] = {}
+        if ii.numel():
+            ious = box_iou(self._iou_camera, pool_boxes[ii], pool_boxes[jj])
+            for i, j, iou in zip(ii.tolist(), jj.tolist(), ious.tolist()):
+                out.setdefault(i, []).append((j if j < n else -1 - (j - n), iou))
+        return out
 
     # ------------------------------------------------------------------ the search
     @torch.no_grad()
@@ -286,10 +338,11 @@ class Detector:
                 f"frames are {frames.shape[-1]}x{frames.shape[-2]} pixels but the calibration is for "
                 f"{self.camera.width}x{self.camera.height}"
             )
-        frames = frames.clone()
+        frames = frames.clone(memory_format=torch.channels_last)  # blacked out in place; OpenCV reads channels-last
         b = frames.shape[0]
         found: list[list[Detection]] = [[] for _ in range(b)]
         kept_boxes: list[list[Tensor]] = [[] for _ in range(b)]
+        kept_rects: list[list[Tensor]] = [[] for _ in range(b)]
         active = torch.ones(b, dtype=torch.bool)  # frames still searched: the last round found someone new there
         env = self._env(frames)  # one environment for every round: inhibition of return blacks out its images
         for r in range(self.rounds):
@@ -308,21 +361,26 @@ class Detector:
                 break
             boxes, images = res["box"][hit], pairs[hit, 0]
             if self.refiner is not None:  # the refined boxes are the proposals from here on
-                boxes = self.refiner.refine(env, boxes.to(env.device), images.to(env.device), images=env.float_images()).cpu()
+                boxes = self.refiner.refine(env, boxes.to(env.device), images.to(env.device), images=env.crop_images()).cpu()
                 self.net_evals += boxes.shape[0] * self.refiner.iterations
             score = self._proposal_scores(env, boxes, images, res["confidence"][hit])
             active = torch.zeros(b, dtype=torch.bool)
-            for i in torch.argsort(-score, stable=True).tolist():
+            outlines = box_outline(self._iou_camera, boxes.to(torch.float64))  # (n, V, 2) pixels
+            rects = torch.cat((outlines.amin(1) - 2.0, outlines.amax(1) + 2.0), -1)  # (n, 4) u0, v0, u1, v1
+            order = torch.argsort(-score, stable=True)
+            overlaps = self._overlaps(boxes.to(torch.float64), rects, images, order, kept_boxes, kept_rects)
+            kept_now: set[int] = set()
+            for i in order.tolist():
                 s = float(score[i])
                 if s < self.min_score:
                     continue
                 img, box = int(images[i]), boxes[i].to(torch.float64)
-                if kept_boxes[img]:
-                    ious = box_iou(self._iou_camera, box.expand(len(kept_boxes[img]), 5), torch.stack(kept_boxes[img]))
-                    if float(ious.max()) > self.merge_iou:
-                        continue
+                if any(iou > self.merge_iou for j, iou in overlaps.get(i, ()) if j < 0 or j in kept_now):
+                    continue  # a duplicate of a detection kept before (j < 0: an earlier round's)
+                kept_now.add(i)
                 kept_boxes[img].append(box)
-                outline = box_outline(self._iou_camera, box[None])[0].numpy()
+                kept_rects[img].append(rects[i])
+                outline = outlines[i].numpy()
                 found[img].append(Detection(tuple(float(v) for v in box), s, np.concatenate((outline, outline[:1])), r))
                 active[img] |= s >= self.continue_score  # someone new
                 if r + 1 < self.rounds:  # inhibition of return: the next round does not see this person

@@ -34,6 +34,7 @@ from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from .checkpoint import CheckpointError, RecordsArgs, build_network, load_checkpoint, save_checkpoint
+from .envs.base import as_pixels
 from .geometry import box_corners
 
 __all__ = ["BoxRefiner", "Refiner", "encode_offsets", "decode_offsets", "perturb_boxes", "make_refine_samples",
@@ -152,17 +153,19 @@ def crop_boxes(env, box: Tensor, image_idx: Tensor, size: int, context: float, i
     uint8 or float, in its place), with ``context`` around each box; ``grid`` points a side are
     projected through the camera and the rest interpolated (the env's ``crop_grid``).
 
-    Float images are read in place; of uint8 ones only the images the boxes lie on are
-    converted to float, so the memory used is that of the batch, not of the dataset.
+    Float images are read in place, and so are uint8 ones with the env's ``"opencv"`` crop
+    backend (fastest channels-last: :meth:`~omnidrl.envs.BoxSearchEnv.crop_images`); otherwise of
+    uint8 images only those the boxes lie on are converted to float, so the memory used is that
+    of the batch, not of the dataset.
     """
     source = env.data_images if images is None else images
-    if source.dtype == torch.float32:
+    if source.dtype == torch.float32 or env.crop_backend == "opencv":
         floats, slots = source, image_idx.to(source.device)
     else:
         used, slots = torch.unique(image_idx, return_inverse=True)
         floats = source[used.to(source.device)].to(torch.float32)
     crops, _ = env.crop(box, floats, slots, image_idx, size=size, context=context, mode="rectified", grid=grid)
-    return crops.clamp_(0, 255).add_(0.5).to(torch.uint8)
+    return as_pixels(crops)
 
 
 def make_refine_samples(env, count: int, settings: RefineSettings = RefineSettings(), *, crop_size: int = 84,

@@ -29,7 +29,8 @@ from tqdm.auto import tqdm
 
 from omnidrl.camera import CalibrationError
 from omnidrl.cli import user_errors
-from omnidrl.detect import DETECT_BATCH, DETECT_MAX_STEPS, Detector, FrameError, coco_results, draw_detections, read_frames, resolve_device
+from omnidrl.detect import (DETECT_BATCH, DETECT_MAX_STEPS, Detector, FrameError, coco_results, draw_detections, read_frames,
+                            resolve_device, set_threads)
 from omnidrl.evaluation import multi_person_metrics
 from omnidrl.geometry import box_iou
 from omnidrl.logging import RerunLogger, detection_blueprint
@@ -73,13 +74,16 @@ def parse_args(argv) -> argparse.Namespace:
                         "agent's own")
     p.add_argument("--merge-iou", type=float, default=0.3, help="proposals overlapping a detection more than this are merged")
     p.add_argument("--select-threshold", type=float, default=0.5, help="classifier score a start needs to be searched")
+    p.add_argument("--crop-backend", default="auto", choices=["auto", "opencv", "kornia", "torch"],
+                   help="how crops are resampled: auto = OpenCV on the CPU (fastest), the agent's own (kornia, as in "
+                        "training) on a GPU")
     p.add_argument("--continue-score", type=float, default=0.5, help="a frame is searched again while its last round found "
                    "a detection scoring at least this")
     p.add_argument("--min-score", type=float, default=0.0, help="drop detections scoring below this")
     p.add_argument("--device", default="cpu", help="cpu, cuda, ... or auto (CUDA when available)")
     p.add_argument("--save-images", action="store_true", help="also write every frame with its detections to <out>/frames/")
     p.add_argument("--save-video", action="store_true", help="also write the frames with their detections as <out>/detections.mp4")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's choice)")
+    p.add_argument("--threads", type=int, default=0, help="CPU threads of torch and of OpenCV's crops (0: their choice)")
     p.add_argument("--no-record", action="store_true", help="do not write the Rerun recording")
     p.add_argument("--rerun-spawn", action="store_true", help="also open the Rerun viewer")
     p.add_argument("--rerun-connect", default=None, metavar="URL", help="also stream to a running Rerun viewer")
@@ -158,7 +162,7 @@ def main(argv=None) -> dict:
     args = parse_args(argv)
     args.device = resolve_device(args.device)
     if args.threads:
-        torch.set_num_threads(args.threads)
+        set_threads(args.threads)
     show = not args.no_progress
     out = Path(args.out) if args.out else default_out(args)
     with user_errors():  # the output folder is checked before anything is loaded, and never overwritten silently
@@ -186,7 +190,8 @@ def main(argv=None) -> dict:
         # one detector per camera (a dataset may have a calibration per image), all with the checkpoint's agent
         detectors = [Detector.from_checkpoint(checkpoint, c, device=args.device, rounds=args.rounds, max_steps=args.max_steps,
                                               merge_iou=args.merge_iou, select_threshold=args.select_threshold, continue_score=args.continue_score,
-                                              min_score=args.min_score, refiner=refiner, start_rings=args.start_rings)
+                                              min_score=args.min_score, refiner=refiner, start_rings=args.start_rings,
+                                              crop_backend=args.crop_backend)
                      for c in search_cameras]
     except (FileNotFoundError, ValueError, CalibrationError) as exc:  # (CheckpointError is a ValueError)
         sys.exit(f"error: {exc}")
@@ -278,7 +283,8 @@ def main(argv=None) -> dict:
                "checkpoint": str(checkpoint), "refiner": None if refiner_path is None else str(refiner_path),
                "start_rings": list(detectors[0].env_options["start_rho"]), "input": args.input or f"{args.data}:{args.split}", "device": args.device,
                "batch": args.batch, "rounds": args.rounds, "max_steps": detectors[0].env_options.get("max_steps"),
-               "merge_iou": args.merge_iou, "select_threshold": args.select_threshold, "continue_score": args.continue_score}
+               "merge_iou": args.merge_iou, "select_threshold": args.select_threshold, "continue_score": args.continue_score,
+               "crop_backend": detectors[0].crop_backend}
     if truth is not None and done:
         scored = multi_person_metrics(results, scored_truth, result_iou, iou_threshold=0.5)
         metrics.update(scored)

@@ -114,7 +114,15 @@ def test_detector_proposals_outlines_and_duplicates(cam):
             assert j["x"] == pytest.approx(x, abs=1e-4) and len(j["outline"]) == len(d.outline)
     # merging: with merge_iou 0 every start overlapping a kept one is a duplicate (neighbours overlap a little)
     det0 = Detector(cam, TriggerAtOnce(), None, env_options={"crop_size": 16}, merge_iou=0.0, rounds=1, num_envs=12)
-    assert len(det0.detect(frames[:1])[0]) < 6
+    kept = det0.detect(frames[:1])[0]
+    assert len(kept) < 6
+    # the same as greedy suppression measuring every pair (equal scores: the starts in order)
+    greedy = []
+    for box in starts.double():
+        if all(float(box_iou(cam, box, other)) <= 0.0 for other in greedy):
+            greedy.append(box)
+    got = torch.tensor([d.box for d in kept], dtype=torch.float64)
+    assert torch.allclose(got, torch.stack(greedy), atol=1e-6)
 
 
 class ShiftOutwards:
@@ -211,6 +219,24 @@ def test_detector_slots_follow_the_batch(cam):
     assert fixed._env(torch.zeros(5, 3, SIZE, SIZE, dtype=torch.uint8)).num_envs == 7
     with pytest.raises(ValueError, match="num_envs"):
         Detector(cam, TriggerAtOnce(), num_envs=0)
+
+
+def test_detector_crop_backend(cam):
+    """On the CPU the detector crops with OpenCV by default and observes no crop bounds; the same detections as
+    with the agent's own backend when nothing reads the pixels; bad choices are refused naming the argument."""
+    frames = torch.stack([painted(cam, PEOPLE[:2]), painted(cam, PEOPLE[2:])])
+    runs = {}
+    for backend in ("auto", "kornia"):
+        det = Detector(cam, TriggerAtOnce(q=2.0), None, env_options={"crop_size": 16}, rounds=2, crop_backend=backend)
+        env = det._env(frames)
+        assert env.crop_backend == ("opencv" if backend == "auto" else "kornia") and "crop_bounds" not in env.reset().keys()
+        runs[backend] = [[(d.box, d.score) for d in dets] for dets in det.detect(frames)]
+    assert runs["auto"] == runs["kornia"]
+    with pytest.raises(ValueError, match="crop_backend must be 'auto' or one of"):
+        Detector(cam, TriggerAtOnce(), crop_backend="cv2")
+    with pytest.raises(ValueError, match="runs on the CPU only"):
+        Detector(cam, TriggerAtOnce(), crop_backend="opencv", device="meta")
+    assert Detector(cam, TriggerAtOnce(), env_options={"crop_backend": "torch"}, device="meta").crop_backend == "torch"
 
 
 def test_detector_rejects_bad_frames(cam):

@@ -14,6 +14,7 @@ from torchrl.envs.utils import ExplorationType, RandomPolicy, check_env_specs, s
 
 from omnidrl.camera import UnifiedCamera, look_down_pose
 from omnidrl.envs import NUM_ACTIONS, TRIGGER, OmniDetectionEnv
+from omnidrl.envs.base import as_pixels
 from omnidrl.envs.image_box import ImageBoxEnv
 from omnidrl.envs.oracle import GreedyIoUPolicy
 from omnidrl.geometry import box_image_bounds, box_iou, box_mask, box_overlap
@@ -250,6 +251,113 @@ def test_sample_grid_by_slot_reads_each_rows_image(backend):
                                                     align_corners=True)
             torch.testing.assert_close(got[i : i + 1], alone, rtol=0, atol=1e-4)
     assert sample_grid(images, grid[:0], torch.zeros(0, dtype=torch.long), backend).shape == (0, 3, 7, 9)
+
+
+def _smooth_images(n: int, h: int, w: int, seed: int) -> torch.Tensor:
+    """(n, 3, h, w) float in [0, 255]: noise blurred to a few-pixel scale (the grey-level steps of a photograph)."""
+    g = torch.Generator().manual_seed(seed)
+    noise = torch.rand(n, 3, h // 4 + 2, w // 4 + 2, generator=g) * 255
+    return torch.nn.functional.interpolate(noise, size=(h, w), mode="bicubic", align_corners=True).clamp(0, 255)
+
+
+def test_opencv_backend_samples_within_a_grey_level_of_grid_sample():
+    """OpenCV's remap against torch's grid_sample. Its positions are rounded to 1/32 pixel, so a sample can be off
+    by at most a 64th of the steepest grey-level step around it (half a 32nd): on smooth images (steps of a few
+    levels a pixel) a fraction of a level, at the image border (a step to the zeros outside, up to 255) at most
+    255/64; uint8 images give uint8 samples, one rounding more. Zeros outside the image; rows in any slot order and
+    tall grids split over several calls give the same numbers as one row alone."""
+    from omnidrl.envs import base
+    from omnidrl.envs.base import sample_grid
+
+    g = torch.Generator().manual_seed(3)
+    floats = _smooth_images(5, 40, 50, seed=2)
+    uint8 = floats.add(0.5).to(torch.uint8)
+    grid = torch.rand(12, 7, 9, 2, generator=g) * 2.4 - 1.2  # some samples outside: zeros
+    grid[0, 0, 0] = torch.tensor([-3.0, 0.0])  # far outside
+    slots = torch.tensor([3, 1, 3, 0, 0, 0, 4, 1, 3, 2, 2, 3])
+    want = sample_grid(floats, grid, slots, "torch")
+    got = sample_grid(floats, grid, slots, "opencv")
+    assert got.dtype == torch.float32 and got.shape == want.shape
+    u, v = (grid[..., 0] + 1) * 0.5 * 49, (grid[..., 1] + 1) * 0.5 * 39  # pixel positions
+    inside = ((u >= 0) & (u <= 49) & (v >= 0) & (v <= 39))[:, None].expand_as(got)
+    steps = torch.cat([floats.diff(dim=d).abs().flatten() for d in (2, 3)])
+    diff = (got - want).abs()  # on average a 128th of a pixel's step (positions off by a uniform ±1/64)
+    assert float(diff[inside].max()) <= float(steps.max()) / 64 + 1e-3
+    assert float(diff[inside].mean()) <= float(steps.mean()) / 64
+    assert float(diff.max()) <= 255 / 64 + 1e-3 and float(diff.max()) > 0  # not grid_sample's numbers
+    assert float(got[0, :, 0, 0].abs().max()) == 0.0
+    want8 = sample_grid(uint8.float(), grid, slots, "torch")
+    got8 = sample_grid(uint8, grid, slots, "opencv")
+    assert got8.dtype == torch.uint8 and got8.is_contiguous(memory_format=torch.channels_last)
+    assert float((got8.float() - want8).abs().max()) <= 255 / 64 + 0.5 + 1e-3
+    # a channels-last copy is read in place and gives the same; no slots: one image per grid
+    assert torch.equal(sample_grid(uint8.contiguous(memory_format=torch.channels_last), grid, slots, "opencv"), got8)
+    assert torch.equal(sample_grid(uint8[slots], grid, None, "opencv"), got8)
+    # row by row, and with every image's tall grid split into one-row calls
+    for i, s in enumerate(slots.tolist()):
+        assert torch.equal(sample_grid(uint8[s : s + 1], grid[i : i + 1], None, "opencv"), got8[i : i + 1])
+    old = base._CV_ROWS
+    try:
+        base._CV_ROWS = 7
+        assert torch.equal(sample_grid(uint8, grid, slots, "opencv"), got8)
+    finally:
+        base._CV_ROWS = old
+    assert sample_grid(uint8, grid[:0], torch.zeros(0, dtype=torch.long), "opencv").shape == (0, 3, 7, 9)
+    with pytest.raises(ValueError, match="crop_backend must be one of"):
+        sample_grid(uint8, grid, slots, "cv2")
+
+
+@pytest.mark.parametrize("share", [True, False])
+def test_an_opencv_environment_observes_the_kornia_crops_within_two_grey_levels(cam, share):
+    """The same search through both backends: uint8 pixels within 255/64 + 1 grey levels of each other (see the
+    test above), a fraction of one on average, the same boxes; without crop_bounds the key is in neither the
+    observation nor the spec."""
+    images = _smooth_images(2, SIZE, SIZE, seed=5).add(0.5).to(torch.uint8)
+    gt, valid = torch.tensor([[PERSON], [OTHER]], dtype=torch.float32), torch.ones(2, 1, dtype=torch.bool)
+    obs = {}
+    for backend in ("kornia", "opencv"):
+        env = OmniDetectionEnv(cam, images, gt, valid, num_envs=4, mode="eval", crop_size=24, crop_mode="rectified",
+                               crop_grid=8, crop_backend=backend, share_images=share, crop_bounds=backend == "kornia")
+        td = env.reset()
+        steps = [td]
+        for a in (0, 2, 4, 6):
+            td = step_mdp(env.step(td.set("action", torch.nn.functional.one_hot(torch.full((4,), a), NUM_ACTIONS))))
+            steps.append(td)
+        obs[backend] = steps
+        assert ("crop_bounds" in env.observation_spec.keys()) == (backend == "kornia")
+        assert ("crop_bounds" in td.keys()) == (backend == "kornia")
+        if backend == "opencv":
+            check_env_specs(env)
+    for a, b in zip(obs["kornia"], obs["opencv"]):
+        assert b["pixels"].dtype == torch.uint8 and torch.equal(a["box"], b["box"])
+        assert float(a["pixels"].float().std()) > 10
+        diff = (a["pixels"].int() - b["pixels"].int()).abs()
+        assert int(diff.max()) <= 5 and float(diff.float().mean()) < 0.3
+
+
+@pytest.mark.parametrize("backend", ["kornia", "opencv"])
+def test_evaluation_starts_reuse_their_sampling_positions(cam, backend):
+    """An evaluation env projects the test starts' crop positions once: its observations, at the starts and after
+    moves, with some slots reset part way, are the crops :meth:`crop` gives the same boxes on their own."""
+    images = _smooth_images(2, SIZE, SIZE, seed=7).add(0.5).to(torch.uint8)
+    env = OmniDetectionEnv(cam, images, torch.tensor([[PERSON], [OTHER]]), torch.ones(2, 1, dtype=torch.bool), num_envs=5,
+                           mode="eval", crop_size=24, crop_mode="rectified", crop_grid=8, crop_backend=backend,
+                           share_images=True, start_rho=(1.5, 3.0), num_starts=4)
+    td = env.reset()
+    for t, a in enumerate((0, 3, 5, 1)):
+        direct = env.crop(env.box, env.crop_images(), env.image_index, env.image_index)[0]
+        assert torch.equal(td["pixels"], as_pixels(direct)), t
+        td = step_mdp(env.step(td.set("action", torch.nn.functional.one_hot(torch.full((5,), a), NUM_ACTIONS))))
+        if t == 1:  # slots 1 and 3 back to (new) starts, the others part way through their runs
+            td = env.reset(td.set("_reset", torch.tensor([[False], [True], [False], [True], [False]])))
+    assert env._start_positions is not None and (env.step_count.flatten() == 0).sum() == 0
+
+
+def test_the_opencv_backend_is_refused_off_the_cpu(cam):
+    img = torch.zeros(1, 3, SIZE, SIZE, dtype=torch.uint8)
+    with pytest.raises(ValueError, match="runs on the CPU only"):
+        OmniDetectionEnv(cam, img, torch.zeros(1, 1, 5), torch.zeros(1, 1, dtype=torch.bool), crop_backend="opencv",
+                         device="meta")
 
 
 def test_black_out_is_an_environment_built_on_the_blacked_out_image(cam):

@@ -52,6 +52,7 @@ from __future__ import annotations
 import math
 from typing import Sequence
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
@@ -104,11 +105,16 @@ class BoxSearchEnv(EnvBase):
         continue_after_trigger: inhibition of return (see the module docstring).
         no_undo: forbid reversing the last move (see the module docstring).
         crop_backend: how crops are resampled: ``"kornia"`` (kornia's ``remap``) or
-            ``"torch"`` (``grid_sample``); the two give the same numbers (see :func:`sample_grid`).
-        share_images: crop every slot from one float copy of its dataset image instead of a
-            copy per slot made at each reset (the same crops; for a few images, as a detector
-            searches, the resets then cost nothing). Not with ``continue_after_trigger``, whose
-            inhibition of return changes a slot's own copy.
+            ``"torch"`` (``grid_sample``), which give the same numbers, or ``"opencv"``
+            (``cv2.remap``: CPU only, faster, a fraction of a grey level from them on average; with
+            ``share_images`` the crops read a channels-last uint8 copy of the images and are
+            uint8 themselves). See :func:`sample_grid`.
+        share_images: crop every slot from one copy of its dataset image (float, or uint8 for
+            the ``"opencv"`` backend) instead of a copy per slot made at each reset (the same
+            crops; for a few images, as a detector searches, the resets then cost nothing). Not
+            with ``continue_after_trigger``, whose inhibition of return changes a slot's own copy.
+        crop_bounds: observe ``crop_bounds``, the pixel rectangle each crop covers (for loggers;
+            False spares a detector its cost).
         device, seed: where tensors live; the seed of the env's own generator.
     """
 
@@ -137,6 +143,7 @@ class BoxSearchEnv(EnvBase):
         no_undo: bool = False,
         crop_backend: str = "kornia",
         share_images: bool = False,
+        crop_bounds: bool = True,
         positive_start_prob: float = 0.75,
         positive_start_coverage: float = 0.3,
         device: torch.device | str = "cpu",
@@ -158,6 +165,8 @@ class BoxSearchEnv(EnvBase):
         if reward_iou is not None and not 0 < reward_iou <= 1:
             raise ValueError(f"reward_iou must be in (0, 1] or None, got {reward_iou}")
         _check_backend(crop_backend)
+        if crop_backend == "opencv" and torch.device(device).type != "cpu":
+            raise ValueError(f"crop_backend 'opencv' runs on the CPU only, got device {device!r}")
         if max_steps < 1 or history_length < 0:
             raise ValueError(f"max_steps must be >= 1 and history_length >= 0, got {max_steps}, {history_length}")
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
@@ -178,6 +187,7 @@ class BoxSearchEnv(EnvBase):
         self.continue_after_trigger = continue_after_trigger
         self.no_undo = bool(no_undo)
         self.crop_backend = crop_backend
+        self.observe_bounds = bool(crop_bounds)
         if not 0 <= positive_start_prob <= 1 or not 0 < positive_start_coverage <= 1:
             raise ValueError(f"positive_start_prob must be in [0, 1] and positive_start_coverage in (0, 1], got {positive_start_prob}, {positive_start_coverage}")
         self.positive_start_prob = positive_start_prob
@@ -207,8 +217,17 @@ class BoxSearchEnv(EnvBase):
         if share_images and continue_after_trigger:
             raise ValueError("share_images cannot be used with continue_after_trigger (inhibition of return edits each slot's image)")
         self.share_images = bool(share_images)
-        self._shared_float = self.data_images.to(torch.float32) if share_images else None
-        self.images_float = torch.empty(n if not share_images else 0, 3, h, w, dtype=torch.float32, device=dev)
+        # the images the crops read: with share_images one copy of the dataset's, float or (opencv) channels-last uint8;
+        # otherwise each slot's float copy (channels-last for opencv, which then reads it in place)
+        layout = torch.channels_last if crop_backend == "opencv" else torch.contiguous_format
+        if not share_images:
+            self._shared = None
+        elif crop_backend == "opencv":
+            self._shared = self.data_images.contiguous(memory_format=torch.channels_last)
+        else:
+            self._shared = self.data_images.to(torch.float32)
+        self.images_float = torch.empty(n if not share_images else 0, 3, h, w, dtype=torch.float32,
+                                        device=dev).contiguous(memory_format=layout)
         # slots whose observation nobody reads (a search with fewer runs left than slots): None or bool (N,); their
         # crops are not computed (zeros), everything else is
         self.idle: Tensor | None = None
@@ -229,7 +248,19 @@ class BoxSearchEnv(EnvBase):
 
     def float_images(self) -> Tensor:
         """(M, 3, H, W) float32: the dataset's images (the shared copy with ``share_images``)."""
-        return self._shared_float if self.share_images else self.data_images.to(torch.float32)
+        if self._shared is not None and self._shared.dtype == torch.float32:
+            return self._shared
+        return self.data_images.to(torch.float32)
+
+    def crop_images(self) -> Tensor:
+        """(M, 3, H, W): the dataset's images as :meth:`crop` reads them best with this environment's
+        backend: :meth:`float_images`, or for ``"opencv"`` a channels-last copy (uint8; the shared
+        one with ``share_images``), blacked-out regions included."""
+        if self._shared is not None:
+            return self._shared
+        if self.crop_backend == "opencv":
+            return self.data_images.contiguous(memory_format=torch.channels_last)
+        return self.data_images.to(torch.float32)
 
     def black_out(self, image: int, mask: Tensor) -> None:
         """Black out the pixels ``mask`` (H, W) bool of dataset image ``image``, in place (its
@@ -247,8 +278,8 @@ class BoxSearchEnv(EnvBase):
             window = (slice(None), slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1))
             part = mask[window[1:]]
             self.data_images[image][window].masked_fill_(part, 0)  # (h, w) broadcast over the channels
-            if self._shared_float is not None:
-                self._shared_float[image][window].masked_fill_(part, 0.0)
+            if self._shared is not None and self._shared is not self.data_images:
+                self._shared[image][window].masked_fill_(part, 0)
         self._images_stale |= (self.image_index == image).cpu()
 
     # ------------------------------------------------------------------ subclass hooks
@@ -299,11 +330,18 @@ class BoxSearchEnv(EnvBase):
 
     def crop(self, box: Tensor, images: Tensor, slots: Tensor | None = None,
              image_idx: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """The crops (n, 3, S, S) float in [0, 255] of boxes (n, D) in float images (n, 3, H, W),
-        and their pixel bounds (n, 4). With ``slots`` (n,), box ``i`` is cropped from
-        ``images[slots[i]]`` (see :func:`sample_grid`); ``image_idx`` (n,) names each box's
-        dataset image (environments with one camera per image need it)."""
+        """The crops (n, 3, S, S) of boxes (n, D) in images (n, 3, H, W), float in [0, 255] (uint8
+        from the ``"opencv"`` backend on uint8 images, see :func:`as_pixels`), and their pixel
+        bounds (n, 4) (None where the environment does not observe ``crop_bounds`` and the crop
+        does not need them). With ``slots`` (n,), box ``i`` is cropped from ``images[slots[i]]``
+        (see :func:`sample_grid`); ``image_idx`` (n,) names each box's dataset image
+        (environments with one camera per image need it)."""
         raise NotImplementedError
+
+    def _crop_observation(self, box: Tensor, images: Tensor, slots: Tensor | None, rows: Tensor) -> tuple[Tensor, Tensor | None]:
+        """:meth:`crop` of the boxes (n, D) of the env slots ``rows`` (n,) for an observation (a subclass may
+        reuse work it knows to be done)."""
+        return self.crop(box, images, slots, self.image_index[rows])
 
     def normalise_box(self, box: Tensor) -> Tensor:
         """Box features (N, F) in roughly [−1, 1]."""
@@ -323,7 +361,7 @@ class BoxSearchEnv(EnvBase):
             "iou": Bounded(0.0, 1.0, shape=(n, 1), device=self.device),
             "person_coverage": Bounded(0.0, 1.0, shape=(n, 1), device=self.device),
             "target_box": Unbounded(shape=(n, d), device=self.device),
-            "crop_bounds": Unbounded(shape=(n, 4), device=self.device),
+            **({"crop_bounds": Unbounded(shape=(n, 4), device=self.device)} if self.observe_bounds else {}),
             "image_index": Unbounded(shape=shape, dtype=torch.long, device=self.device),
             "start_index": Unbounded(shape=shape, dtype=torch.long, device=self.device),
             "step_count": Unbounded(shape=(n, 1), dtype=torch.long, device=self.device),
@@ -442,28 +480,31 @@ class BoxSearchEnv(EnvBase):
         busy = None if idle is None or not idle.any() else (~idle).nonzero().flatten()  # None: every row is cropped
         rows = idx_slots if busy is None else idx_slots[busy]
         if self.share_images:  # each row reads its dataset image
-            source, index = self._shared_float, self.image_index[rows]
+            source, index = self._shared, self.image_index[rows]
         else:  # each row reads its slot's copy (all slots at once: the whole batch)
             source, index = self.images_float, None if every and busy is None else rows
         if busy is None:
-            crops, bounds = self.crop(box, source, index, self.image_index[rows])
+            crops, bounds = self._crop_observation(box, source, index, rows)
+            crops = as_pixels(crops)
         else:
-            crops = torch.zeros(idx_slots.numel(), 3, self.crop_size, self.crop_size, device=self.device)
-            bounds = torch.zeros(idx_slots.numel(), 4, device=self.device)
+            crops = torch.zeros(idx_slots.numel(), 3, self.crop_size, self.crop_size, dtype=torch.uint8, device=self.device)
+            bounds = torch.zeros(idx_slots.numel(), 4, device=self.device) if self.observe_bounds else None
             if busy.numel():
-                part, part_bounds = self.crop(box[busy], source, index, self.image_index[rows])
-                crops[busy], bounds[busy] = part, part_bounds.to(bounds.dtype)
+                part, part_bounds = self._crop_observation(box[busy], source, index, rows)
+                crops[busy] = as_pixels(part)
+                if bounds is not None:
+                    bounds[busy] = part_bounds.to(bounds.dtype)
         if target is None:
             target = self._target(box, idx_slots)
         iou, idx, coverage = target
         image_index = self.image_index[idx_slots]
         out = {
-            "pixels": crops.clamp_(0, 255).add_(0.5).to(torch.uint8),  # round half up
+            "pixels": crops,
             "box": box.clone(),
             "iou": iou[:, None].to(torch.float32),
             "person_coverage": coverage[:, None].to(torch.float32),
             "target_box": self.data_boxes[image_index, idx],
-            "crop_bounds": bounds.to(torch.float32),
+            **({"crop_bounds": bounds.to(torch.float32)} if self.observe_bounds else {}),
             "image_index": image_index.clone(),
             "start_index": self.start_index[idx_slots].clone(),
             "step_count": self.step_count[idx_slots].clone(),
@@ -599,12 +640,21 @@ class BoxSearchEnv(EnvBase):
         return out
 
 
-CROP_BACKENDS = ("kornia", "torch")
+CROP_BACKENDS = ("kornia", "torch", "opencv")
+_CV_ROWS = 16384  # output rows of one cv2.remap call (its maps are limited to 32767 a side)
 
 
 def _check_backend(backend: str) -> None:
     if backend not in CROP_BACKENDS:
         raise ValueError(f"crop_backend must be one of {CROP_BACKENDS}, got {backend!r}")
+
+
+def as_pixels(crops: Tensor) -> Tensor:
+    """Crops as the networks' uint8 pixels: float samples in [0, 255] clamped and rounded half
+    up (in place), uint8 ones (the ``"opencv"`` backend's on uint8 images) as they are."""
+    if crops.dtype == torch.uint8:
+        return crops
+    return crops.clamp_(0, 255).add_(0.5).to(torch.uint8)
 
 
 def _remap(images: Tensor, grid: Tensor, backend: str) -> Tensor:
@@ -617,11 +667,52 @@ def _remap(images: Tensor, grid: Tensor, backend: str) -> Tensor:
     return torch.nn.functional.grid_sample(images, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
 
 
+def _sample_opencv(images: Tensor, grid: Tensor, slots: Tensor) -> Tensor:
+    """``cv2.remap`` (bilinear, zeros outside) of ``images[slots[i]]`` at grid ``i`` (n, h, w, 2): (n, C, h, w) of
+    the images' dtype, channels-last. The rows are grouped by image and each group's samples written by one call
+    straight into the output; a channels-last image (the environment's copy for this backend) is read in place.
+    OpenCV rounds the positions to 1/32 pixel, so its samples differ from ``grid_sample``'s by at most a 64th of
+    the steepest grey-level step around them (up to 4 levels at a black-to-white edge), a fraction of a level on
+    average."""
+    import cv2
+
+    n, h, w = grid.shape[:3]
+    c, height, width = images.shape[1:]
+    if c > 4 or images.device.type != "cpu":
+        raise ValueError(f"the opencv crop backend reads CPU images of at most 4 channels, got {c} on {images.device}")
+    buf = np.empty((n * h, w, c), dtype=torch.empty(0, dtype=images.dtype).numpy().dtype)
+    if n:
+        order = torch.argsort(slots, stable=True)
+        in_order = bool((order == torch.arange(n)).all())
+        g = (grid if in_order else grid[order]).detach().to(torch.float32)
+        u = g[..., 0].add(1.0).mul_(0.5 * (width - 1)).reshape(n * h, w).numpy()
+        v = g[..., 1].add(1.0).mul_(0.5 * (height - 1)).reshape(n * h, w).numpy()
+        distinct, counts = torch.unique_consecutive(slots[order], return_counts=True)
+        first = 0
+        for image, k in zip(distinct.tolist(), counts.tolist()):
+            src = images[image].permute(1, 2, 0)
+            src = (src if src.is_contiguous() else src.contiguous()).numpy()
+            for a in range(first * h, (first + k) * h, _CV_ROWS):
+                rows = slice(a, min(a + _CV_ROWS, (first + k) * h))
+                out = cv2.remap(src, u[rows], v[rows], cv2.INTER_LINEAR, dst=buf[rows], borderMode=cv2.BORDER_CONSTANT,
+                                borderValue=0)
+                if not np.shares_memory(out, buf):
+                    buf[rows] = out.reshape(buf[rows].shape)
+            first += k
+    samples = torch.from_numpy(buf).reshape(n, h, w, c)
+    if n and not in_order:
+        samples = samples.index_copy(0, order, samples)  # back to the rows' order
+    return samples.permute(0, 3, 1, 2)
+
+
 def sample_grid(images: Tensor, grid: Tensor, slots: Tensor | None = None, backend: str = "kornia") -> Tensor:
     """Bilinear samples (n, C, h, w) of ``images`` at the normalised ``grid`` (n, h, w, 2)
     (``grid_sample``'s convention, ``align_corners=True``, zeros outside), by kornia's
     ``remap`` (``backend="kornia"``) or torch's ``grid_sample`` (``"torch"``), which give the
-    same numbers (kornia's remap of a normalised grid is a grid_sample).
+    same numbers (kornia's remap of a normalised grid is a grid_sample), or OpenCV's ``remap``
+    (``"opencv"``, CPU only: faster, and on uint8 images it returns uint8 samples rounded to
+    the nearest grey level; a float image gives float samples. Its weights are fixed-point,
+    so its numbers are not grid_sample's: the detector's choice, not training's).
 
     Without ``slots``, ``images`` is (n, C, H, W), one per grid. With ``slots`` (n,), grid
     ``i`` samples ``images[slots[i]]``: one call per distinct image on a view, because
@@ -631,6 +722,8 @@ def sample_grid(images: Tensor, grid: Tensor, slots: Tensor | None = None, backe
     those of one call per row).
     """
     _check_backend(backend)
+    if backend == "opencv":
+        return _sample_opencv(images, grid, torch.arange(grid.shape[0]) if slots is None else slots.cpu())
     if slots is None:
         return _remap(images, grid, backend)
     n, h, w = grid.shape[:3]

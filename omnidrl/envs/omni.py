@@ -175,6 +175,7 @@ class OmniDetectionEnv(BoxSearchEnv):
         self.crop_mode = crop_mode
         self.crop_context = float(crop_context)
         self._gt_areas: Tensor | None = None
+        self._start_positions: Tensor | None = None  # the test starts' crop sampling positions (eval, one camera)
         self.max_angular_width = max_angular_width
         device = kwargs.get("device", "cpu")
         self.cameras = [c.to(device=device, dtype=torch.float32) for c in cameras]
@@ -357,7 +358,9 @@ class OmniDetectionEnv(BoxSearchEnv):
         if self.camera_index is not None and image_idx is None:
             raise ValueError("with several cameras, crop needs the dataset image (image_idx) of each box")
         pick = lambda t, r: t if r is None else t[r]  # noqa: E731
-        bounds = self._per_camera(image_idx, lambda cam, r: box_image_bounds(cam, pick(box, r)))
+        bounds = None  # the rectified crops do not need them: computed for the observation's crop_bounds only
+        if mode == "enclosing" or self.observe_bounds:
+            bounds = self._per_camera(image_idx, lambda cam, r: box_image_bounds(cam, pick(box, r)))
         if mode == "enclosing":
             u0, v0 = bounds[:, 0], bounds[:, 1]
             u1 = torch.maximum(bounds[:, 2], u0 + 1)
@@ -366,10 +369,19 @@ class OmniDetectionEnv(BoxSearchEnv):
                 du, dv = c * (u1 - u0), c * (v1 - v0)
                 u0, u1, v0, v1 = u0 - du, u1 + du, v0 - dv, v1 + dv
             return crop_rectangles(images, torch.stack((u0, v0, u1, v1), -1), s, slots, self.crop_backend), bounds
-        # rectified: rows from the top edge down, columns from the β+ side (viewer's left) to β−
-        corners = box_corners(box)  # (N, 4, 3): x1, x2, x3, x4
         lattice = self.crop_grid if grid is None else check_crop_grid(grid)
-        g = lattice if 0 < lattice < s else s  # points projected per side
+        return sample_grid(images, self.rectified_positions(box, image_idx, s, c, lattice), slots, self.crop_backend), bounds
+
+    def rectified_positions(self, box: Tensor, image_idx: Tensor | None, size: int, context: float, lattice: int) -> Tensor:
+        """Where the rectified crops (``size`` × ``size``, ``context`` around each box) of boxes (n, 5)
+        sample their images: (n, size, size, 2) in ``grid_sample``'s normalised coordinates, points of the
+        box's plane projected through its image's camera (``image_idx``), on a ``lattice`` × ``lattice``
+        grid interpolated to every pixel (0 or ≥ size: every pixel projected)."""
+        pick = lambda t, r: t if r is None else t[r]  # noqa: E731
+        c = context
+        # rows from the top edge down, columns from the β+ side (viewer's left) to β−
+        corners = box_corners(box)  # (N, 4, 3): x1, x2, x3, x4
+        g = lattice if 0 < lattice < size else size  # points projected per side
         t = torch.linspace(-c, 1 + c, g, device=box.device)
         top_left, top_right = corners[:, 3], corners[:, 2]
         bottom_left, bottom_right = corners[:, 1], corners[:, 0]
@@ -386,9 +398,27 @@ class OmniDetectionEnv(BoxSearchEnv):
             return torch.stack((2 * pix[..., 0] / (cam.width - 1) - 1, 2 * pix[..., 1] / (cam.height - 1) - 1), dim=-1)
 
         positions = self._per_camera(image_idx, grid)  # (N, g, g, 2)
-        if g < s:  # the lattice's positions interpolated bilinearly to every pixel, as two matrix products
-            w = linear_interpolation_matrix(g, s).to(positions)
-            positions = torch.einsum("ig,nghc,jh->nijc", w, positions, w)
+        if g < size:  # the lattice's positions interpolated bilinearly to every pixel, as two matrix products
+            w = linear_interpolation_matrix(g, size).to(positions)
+            positions = (w @ positions.permute(0, 3, 1, 2) @ w.T).permute(0, 2, 3, 1)
+        return positions
+
+    def _crop_observation(self, box: Tensor, images: Tensor, slots: Tensor | None, rows: Tensor) -> tuple[Tensor, Tensor | None]:
+        """Evaluation runs begin at the fixed test starts: with one camera their sampling positions are projected
+        once and reused by every reset (a detector's first observations, half its crops)."""
+        if self.mode != "eval" or self.crop_mode != "rectified" or self.camera_index is not None:
+            return super()._crop_observation(box, images, slots, rows)
+        at = self.step_count[rows, 0] == 0  # still at the start box
+        if not bool(at.any()):
+            return super()._crop_observation(box, images, slots, rows)
+        s, c, lattice = self.crop_size, self.crop_context, self.crop_grid
+        if self._start_positions is None:
+            self._start_positions = self.rectified_positions(self._starts.to(self.device), None, s, c, lattice)
+        positions = self._start_positions[self.start_index[rows]]
+        if not bool(at.all()):
+            moved = (~at).nonzero().flatten()
+            positions[moved] = self.rectified_positions(box[moved], None, s, c, lattice)
+        bounds = box_image_bounds(self.cameras[0], box) if self.observe_bounds else None
         return sample_grid(images, positions, slots, self.crop_backend), bounds
 
     def normalise_box(self, box: Tensor) -> Tensor:
