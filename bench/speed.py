@@ -6,10 +6,13 @@
 
 0. **Detection** as ``recipes/detect.py`` runs it (the shipped agent by name, or a checkpoint):
    frames/s, network evaluations per frame, the time spent inside the networks' own forward
-   passes for those evaluations and the overhead ratio (the search's time over that), with the
-   rectified crop's sampling positions interpolated from a 22 × 22 projected lattice (the
-   detector's default) for ``--detect-batches`` frames searched at once (1: a live camera), and
-   projected at every pixel (as in training) at the recipe's default batch.
+   passes for those evaluations (the modules' ``forward`` and ``classify``, the refiner's
+   ``forward``), the time of the policy and classifier calls as made (TensorDict modules) and
+   the overhead ratio (the search's time over the networks' own), with the rectified crop's
+   sampling positions interpolated from a 22 × 22 projected lattice (the detector's default)
+   for ``--detect-batches`` frames searched at once (1: a live camera); at the recipe's default
+   batch also resampled by kornia (as in training) instead of OpenCV, and projected at every
+   pixel (as in training).
 
 On the same freshly rendered scenes (one person each, ``synthetic_camera`` of each size):
 
@@ -121,10 +124,12 @@ def time_forward(module: torch.nn.Module) -> dict:
     return clock
 
 
-def detection_rate(scenes: Scenes, checkpoint, crop_grid: int, batch: int | None = None) -> dict:
+def detection_rate(scenes: Scenes, checkpoint, crop_grid: int, batch: int | None = None, crop_backend: str = "auto") -> dict:
     """``recipes/detect.py``'s search (:class:`omnidrl.detect.Detector`, its defaults) over the scenes: frames/s,
     network evaluations per frame, and the overhead: the search's time over the time spent inside the networks'
-    own forward passes (the Q-network, the classifier and the refiner) for the same evaluations."""
+    own forward passes (the Q-network's ``forward``, its ``classify`` and the refiner's ``forward``) for the same
+    evaluations; also the time of the policy and classifier calls as the search makes them (TensorDict modules,
+    their key handling included)."""
     from omnidrl.detect import DETECT_BATCH, DETECT_MAX_STEPS, Detector
     from omnidrl.evaluation import multi_person_metrics
     from omnidrl.geometry import box_iou
@@ -135,8 +140,12 @@ def detection_rate(scenes: Scenes, checkpoint, crop_grid: int, batch: int | None
     batch = batch or DETECT_BATCH
     refiner = companion_refiner(checkpoint)  # recipes/detect.py's --refiner auto
     detector = Detector.from_checkpoint(checkpoint, scenes.camera, crop_grid=crop_grid, max_steps=DETECT_MAX_STEPS,
-                                        refiner=Refiner.load(refiner) if refiner is not None else None)
+                                        refiner=Refiner.load(refiner) if refiner is not None else None, crop_backend=crop_backend)
     detector.detect(scenes.images[:1])  # warm-up
+    net = detector.network
+    q_forward = time_forward(net)
+    if callable(getattr(net, "classify", None)):
+        net.classify = Timed(net.classify)  # the classifier's TensorDict module calls it
     detector.policy, detector.scorer = Timed(detector.policy), Timed(detector.scorer) if detector.scorer else None
     refining = time_forward(detector.refiner.net) if detector.refiner is not None else {"seconds": 0.0}
     detector.net_evals = 0
@@ -146,12 +155,14 @@ def detection_rate(scenes: Scenes, checkpoint, crop_grid: int, batch: int | None
             results.append((torch.tensor([d.box for d in dets], dtype=torch.float64).reshape(-1, 5),
                             torch.tensor([d.score for d in dets], dtype=torch.float64)))
     total = time.perf_counter() - start
-    network = detector.policy.seconds + (detector.scorer.seconds if detector.scorer else 0.0) + refining["seconds"]
+    calls = detector.policy.seconds + (detector.scorer.seconds if detector.scorer else 0.0) + refining["seconds"]
+    network = q_forward["seconds"] + (net.classify.seconds if isinstance(net.__dict__.get("classify"), Timed) else 0.0) + refining["seconds"]
     cam = scenes.camera.to("cpu", torch.float64)
     truth = [scenes.gt[k][scenes.valid[k]].to(torch.float64) for k in range(len(scenes))]
     m = multi_person_metrics(results, truth, lambda a, b: box_iou(cam, a, b))
     return {"frames_per_s": len(scenes) / total, "net_evals_per_frame": detector.net_evals / len(scenes),
-            "network_ms_per_frame": 1e3 * network / len(scenes), "ms_per_frame": 1e3 * total / len(scenes),
+            "network_ms_per_frame": 1e3 * network / len(scenes), "calls_ms_per_frame": 1e3 * calls / len(scenes),
+            "crop_backend": detector.crop_backend, "ms_per_frame": 1e3 * total / len(scenes),
             "overhead": total / max(network, 1e-9), "recall": m["recall"], "ap50": m["ap50"]}
 
 
@@ -240,16 +251,18 @@ def main(argv=None) -> dict:
     if weights is not None:
         from omnidrl.detect import DETECT_BATCH
 
-        runs = [(22, b) for b in args.detect_batches] + [(0, DETECT_BATCH)]
-        detection = {f"{g}/{b}": {"crop_grid": g, "batch": b, **detection_rate(scenes[640], weights, g, b)} for g, b in runs}
+        runs = [(22, b, "auto") for b in args.detect_batches] + [(22, DETECT_BATCH, "kornia"), (0, DETECT_BATCH, "auto")]
+        detection = {f"{g}/{b}/{c}": {"crop_grid": g, "batch": b, **detection_rate(scenes[640], weights, g, b, c)} for g, b, c in runs}
         result["detection_640"] = detection
-        rows = [[f"{d['crop_grid']} × {d['crop_grid']}" if d["crop_grid"] else "every pixel", str(d["batch"]), f"{d['frames_per_s']:.2f}",
-                 f"{d['ms_per_frame']:.0f}", f"{d['net_evals_per_frame']:.0f}", f"{d['network_ms_per_frame']:.0f}", f"{d['overhead']:.2f}×",
+        rows = [[f"{d['crop_grid']} × {d['crop_grid']}" if d["crop_grid"] else "every pixel", d["crop_backend"], str(d["batch"]),
+                 f"{d['frames_per_s']:.2f}", f"{d['ms_per_frame']:.0f}", f"{d['net_evals_per_frame']:.0f}",
+                 f"{d['network_ms_per_frame']:.0f}", f"{d['calls_ms_per_frame']:.0f}", f"{d['overhead']:.2f}×",
                  f"{d['recall']:.3f}", f"{d['ap50']:.3f}"]
                 for d in detection.values()]
         text += [f"**Detection (`recipes/detect.py`'s search; its default batch is {DETECT_BATCH} frames), 640×640**", "",
-                 md_table(["crop lattice projected", "frames a batch", "frames/s", "ms / frame", "network evaluations / frame",
-                           "network ms / frame", "overhead (search / network)", "recall", "AP50"], rows), ""]
+                 md_table(["crop lattice projected", "resampling", "frames a batch", "frames/s", "ms / frame",
+                           "network evaluations / frame", "network ms / frame", "policy and classifier calls ms / frame",
+                           "overhead (search / network)", "recall", "AP50"], rows), ""]
     if args.detect_only:
         md = "\n".join(text + [f"Agent: {agent_name}; {args.images} scenes; torch threads {args.threads}; {result['machine']}."])
         args.out.mkdir(parents=True, exist_ok=True)

@@ -80,8 +80,8 @@ class Agent:
         self.network = network
         self.in_keys = observation_keys(env)
         module = TensorDictModule(network, in_keys=self.in_keys, out_keys=["action_value"])
-        self.actor = QValueActor(module, spec=env.action_spec, action_space="one-hot",
-                                 action_mask_key="action_mask" if env.no_undo else None)
+        self.action_mask_key = "action_mask" if env.no_undo else None
+        self.actor = QValueActor(module, spec=env.action_spec, action_space="one-hot", action_mask_key=self.action_mask_key)
         has_classifier = callable(getattr(network, "classify", None))
         self.classifier = (TensorDictModule(ClassifierHead(network), in_keys=["pixels"], out_keys=["class_logits"])
                            if has_classifier else None)
@@ -94,13 +94,33 @@ class Agent:
         """P(pedestrian) (N,) of the crops of a TensorDict (the test protocol's start scorer), or None."""
         if self.classifier is None:
             return None
-        classifier = self.classifier
+        network = self.network
 
         def score(td: TensorDictBase) -> Tensor:
-            logits = classifier(td.select("pixels").copy()).get("class_logits")
-            return torch.softmax(logits, -1)[..., 1]
+            return torch.softmax(network.classify(td.get("pixels")), -1)[..., 1]
 
         return score
+
+    def greedy(self) -> Callable[[TensorDictBase], TensorDictBase]:
+        """The :attr:`actor`'s greedy step as a plain function of a TensorDict: the network on the
+        observation's entries, forbidden actions (``action_mask``) at the lowest float, the one-hot
+        ``action`` of the highest value, ``action_value`` and ``chosen_action_value``, as TorchRL's
+        ``QValueActor`` writes them (the same numbers, tested), without a TensorDict module's
+        per-call bookkeeping: what a detector calls for every step of its search."""
+        network, keys, mask_key = self.network, list(self.in_keys), self.action_mask_key
+
+        def act(td: TensorDictBase) -> TensorDictBase:
+            values = network(*(td.get(k) for k in keys))
+            if mask_key is not None:
+                values = torch.where(td.get(mask_key), values, torch.finfo(values.dtype).min)
+            action = (values == values.max(-1, keepdim=True)[0]).to(torch.long)
+            td.set("action_value", values)
+            td.set("action", action)
+            td.set("chosen_action_value", (action * values).sum(-1, True))
+            return td
+
+        act.in_keys = keys + ([mask_key] if mask_key else [])  # what it reads, as a TensorDict module would say
+        return act
 
     def to(self, device) -> "Agent":
         self.network.to(device)

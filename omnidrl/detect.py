@@ -22,7 +22,10 @@
    finds people, so there is no cap on people per frame, only the budget ``rounds`` (at most
    that many rounds).
 
-All frames of a batch are searched at once, in one batched environment. A detection holds
+All frames of a batch are searched at once, in one batched environment, whose crops are
+resampled on the CPU by OpenCV from channels-last uint8 frames (``crop_backend``,
+:data:`DETECT_CROP_BACKEND`: a fraction of a grey level from the float ``grid_sample`` the
+agents train with, and faster). A detection holds
 the world box ``(ρ, β, z, w, h)`` (see :mod:`omnidrl.geometry`), the floor position
 ``x = ρ cos β, y = ρ sin β`` of the person's feet, the score and the closed image outline in
 pixels (:func:`omnidrl.geometry.box_outline`).
@@ -226,6 +229,7 @@ class Detector:
         self.crop_backend = crop_backend
         self._iou_camera = camera.to("cpu", torch.float64)
         self.net_evals = 0  # policy and classifier forward passes (per crop) so far
+        self.network: torch.nn.Module | None = None  # the agent's network (from_checkpoint)
         self.config: dict = {}
 
     @classmethod
@@ -266,7 +270,8 @@ class Detector:
         probe = detector._env(torch.zeros(1, 3, camera.height, camera.width, dtype=torch.uint8))
         agent, _ = Agent.load(path, probe, device=detector.device)
         agent.eval()
-        detector.policy, detector.scorer = agent.actor, agent.scorer()
+        # the actor's greedy step as a plain function (the same actions, without a TensorDict module's bookkeeping)
+        detector.policy, detector.scorer, detector.network = agent.greedy(), agent.scorer(), agent.network
         detector.config = {"run": state["run"], "config": state["config"], "network": state["network"]["class"]}
         return detector
 

@@ -664,3 +664,37 @@ def test_the_main_job_is_the_measured_configuration():
     assert dataclasses.replace(dr, name="quick", data=quick.data) == quick and dr.data.dataset == "synth-dr"
     shipped = Config.from_dict(torch.load(pretrained_path("catadioptric"), weights_only=True)["config"])
     assert dataclasses.replace(shipped, name="general") == general
+
+
+@pytest.mark.parametrize("no_undo", [False, True])
+def test_greedy_step_is_the_actors(env, no_undo):
+    """Agent.greedy writes what TorchRL's QValueActor writes (under deterministic exploration): the same action
+    values, masked where the no-undo rule forbids a move, one-hot actions and chosen values; ties give every tied
+    action, as the actor's one-hot does. Agent.scorer is the softmax of the network's classify."""
+    cam = env.camera
+    images = torch.randint(0, 256, (2, 3, 160, 160), generator=torch.Generator().manual_seed(2), dtype=torch.uint8)
+    e = OmniDetectionEnv(cam, images, env.data_boxes[:2], torch.ones(2, 1, dtype=torch.bool), num_envs=4, crop_size=48,
+                         history_length=2, box_features=True, no_undo=no_undo, seed=0)
+    torch.manual_seed(0)
+    net = MultiTaskNet(48, extra_dim(e)).eval()
+    agent = Agent(net, e)
+    td = e.reset()
+    for step in range(3):  # later steps carry an action mask with forbidden moves
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            want, got = agent.actor(td.clone()), agent.greedy()(td.clone())
+        for key in ("action_value", "action", "chosen_action_value"):
+            assert torch.equal(got[key], want[key]), (step, key)
+        if no_undo and step:
+            assert (got["action_value"] == torch.finfo(torch.float32).min).any()
+        td = e.step(want.set("action", torch.nn.functional.one_hot(torch.full((4,), 2 * step), NUM_ACTIONS)))
+        td = td["next"].exclude("reward", "done", "terminated", "truncated")
+    class Zeros(torch.nn.Module):  # a stand-in whose values tie everywhere
+        def forward(self, pixels, *extras):
+            return torch.zeros(pixels.shape[0], NUM_ACTIONS)
+
+    flat = Agent(Zeros(), e)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        assert torch.equal(flat.greedy()(td.clone())["action"], flat.actor(td.clone())["action"])
+    with torch.no_grad():
+        probs = agent.scorer()(td)
+        assert torch.allclose(probs, torch.softmax(net.classify(td["pixels"]), -1)[:, 1]) and probs.shape == (4,)
