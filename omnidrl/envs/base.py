@@ -35,8 +35,8 @@ and the start boxes. Observations (all in the root of the TensorDict):
 ``person_coverage`` float32 (N, 1)
     the largest fraction of any (unfound) person's region that lies inside the box: the
     privileged label source of the classification branch, not meant as a network input.
-``crop_bounds`` float32 (N, 4)
-    the pixel rectangle (u0, v0, u1, v1) the crop was taken from.
+``crop_bounds`` float32 (N, 4), unless ``crop_bounds=False``
+    the pixel rectangle (u0, v0, u1, v1) the crop was taken from (for loggers).
 ``image_index`` int64 (N,), ``start_index`` int64 (N,), ``step_count`` int64 (N, 1)
     which dataset image, which start box, and how many actions so far.
 ``action_history`` float32 (N, 9 · L), optional
