@@ -78,8 +78,9 @@ def detect_start_rings(trained: float | tuple[float, ...]) -> tuple[float, ...]:
 
 def detect_slots(frames: int) -> int:
     """Environment slots for a batch of ``frames``: three per frame (most frames run one to three starts at
-    once), at most 64."""
-    return max(1, min(64, 3 * int(frames)))
+    once), at least 6 (a frame searched alone runs more of its starts side by side: 4.1 frames/s against
+    3.9 with 3 slots, docs/results.md) and at most 64."""
+    return min(64, max(6, 3 * int(frames)))
 
 
 __all__ = ["DETECT_MAX_STEPS", "DETECT_BATCH", "DETECT_RINGS", "DETECT_CROP_BACKEND", "detect_start_rings", "detect_slots", "Detection", "Detector",
@@ -165,7 +166,7 @@ class Detector:
             frame is searched again only while its last round found someone new.
         min_score: proposals scoring below this are dropped.
         num_envs: environment slots (runs searched at once); None: three per frame of the
-            batch, at most 64 (:func:`detect_slots`).
+            batch, at least 6 and at most 64 (:func:`detect_slots`).
         crop_grid: rectified crops are sampled at positions interpolated from a ``crop_grid``
             × ``crop_grid`` lattice projected through the camera (see
             :class:`~omnidrl.envs.OmniDetectionEnv`; 0: every pixel projected, as in training).

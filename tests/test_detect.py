@@ -209,10 +209,10 @@ def test_detector_finds_several_people_with_an_oracle_policy(cam):
 
 
 def test_detector_slots_follow_the_batch(cam):
-    """By default a batch of B frames is searched with min(64, 3 B) slots; an explicit count is kept."""
+    """By default a batch of B frames is searched with min(64, max(6, 3 B)) slots; an explicit count is kept."""
     from omnidrl.detect import detect_slots
 
-    assert [detect_slots(b) for b in (1, 2, 16, 21, 22, 100)] == [3, 6, 48, 63, 64, 64]
+    assert [detect_slots(b) for b in (1, 2, 3, 16, 21, 22, 100)] == [6, 6, 9, 48, 63, 64, 64]
     det = Detector(cam, TriggerAtOnce(), None, env_options={"crop_size": 16})
     assert det._env(torch.zeros(5, 3, SIZE, SIZE, dtype=torch.uint8)).num_envs == 15
     fixed = Detector(cam, TriggerAtOnce(), None, env_options={"crop_size": 16}, num_envs=7)
