@@ -246,16 +246,10 @@ class BoxSearchEnv(EnvBase):
             self._images_stale.zero_()
         return self._images
 
-    def float_images(self) -> Tensor:
-        """(M, 3, H, W) float32: the dataset's images (the shared copy with ``share_images``)."""
-        if self._shared is not None and self._shared.dtype == torch.float32:
-            return self._shared
-        return self.data_images.to(torch.float32)
-
     def crop_images(self) -> Tensor:
-        """(M, 3, H, W): the dataset's images as :meth:`crop` reads them best with this environment's
-        backend: :meth:`float_images`, or for ``"opencv"`` a channels-last copy (uint8; the shared
-        one with ``share_images``), blacked-out regions included."""
+        """(M, 3, H, W): the dataset's images as :meth:`crop` reads them with this environment's
+        backend, blacked-out regions included: float32, or for ``"opencv"`` a channels-last uint8
+        copy (the shared copy with ``share_images``, so nothing is copied)."""
         if self._shared is not None:
             return self._shared
         if self.crop_backend == "opencv":
@@ -264,7 +258,7 @@ class BoxSearchEnv(EnvBase):
 
     def black_out(self, image: int, mask: Tensor) -> None:
         """Black out the pixels ``mask`` (H, W) bool of dataset image ``image``, in place (its
-        float copy too, with ``share_images``): every observation from the next one on sees
+        shared copy the crops read too, with ``share_images``): every observation from the next one on sees
         them black (without ``share_images``: every slot loaded with the image from its next
         reset on). The detector's inhibition of return between rounds, in one environment.
         """
