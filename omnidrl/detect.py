@@ -310,7 +310,7 @@ class Detector:
     def _overlaps(self, boxes: Tensor, rects: Tensor, images: Tensor, order: Tensor, kept_boxes: list[list[Tensor]],
                   kept_rects: list[list[Tensor]]) -> dict[int, list[tuple[int, float]]]:
         """For each proposal i (boxes (n, 5) float64 on frames ``images``, ranked by ``order``), the IoUs with the
-        proposals ranked before it and the detections kept in earlier rounds (as ``-1 - k``, k counting those)
+        proposals ranked before it and the detections kept in earlier rounds (as ``-1``)
         on its frame, measured in one call: ``{i: [(j, iou), ...]}``. Only pairs whose outline rectangles
         ``rects`` (pixels, a little wider than the outlines) meet are measured: regions apart overlap by nothing."""
         n = boxes.shape[0]
@@ -329,7 +329,7 @@ class Detector:
         if ii.numel():
             ious = box_iou(self._iou_camera, pool_boxes[ii], pool_boxes[jj])
             for i, j, iou in zip(ii.tolist(), jj.tolist(), ious.tolist()):
-                out.setdefault(i, []).append((j if j < n else -1 - (j - n), iou))
+                out.setdefault(i, []).append((j if j < n else -1, iou))
         return out
 
     # ------------------------------------------------------------------ the search
