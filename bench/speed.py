@@ -7,7 +7,7 @@
 0. **Detection** as ``recipes/detect.py`` runs it (the shipped agent by name, or a checkpoint):
    frames/s, network evaluations per frame, the time spent inside the networks' own forward
    passes for those evaluations (the modules' ``forward`` and ``classify``, the refiner's
-   ``forward``), the time of the policy and classifier calls as made (TensorDict modules) and
+   ``forward``), the time of the policy's and classifier's calls as made (with their input handling) and
    the overhead ratio (the search's time over the networks' own), with the rectified crop's
    sampling positions interpolated from a 22 × 22 projected lattice (the detector's default)
    for ``--detect-batches`` frames searched at once (1: a live camera); at the recipe's default
@@ -128,8 +128,8 @@ def detection_rate(scenes: Scenes, checkpoint, crop_grid: int, batch: int | None
     """``recipes/detect.py``'s search (:class:`omnidrl.detect.Detector`, its defaults) over the scenes: frames/s,
     network evaluations per frame, and the overhead: the search's time over the time spent inside the networks'
     own forward passes (the Q-network's ``forward``, its ``classify`` and the refiner's ``forward``) for the same
-    evaluations; also the time of the policy and classifier calls as the search makes them (TensorDict modules,
-    their key handling included)."""
+    evaluations; also the time of the policy's Q-values, the classifier and the refiner as the search calls them
+    (their input handling included)."""
     from omnidrl.detect import DETECT_BATCH, DETECT_MAX_STEPS, Detector
     from omnidrl.evaluation import multi_person_metrics
     from omnidrl.geometry import box_iou
@@ -147,6 +147,7 @@ def detection_rate(scenes: Scenes, checkpoint, crop_grid: int, batch: int | None
     if callable(getattr(net, "classify", None)):
         net.classify = Timed(net.classify)  # the classifier's TensorDict module calls it
     detector.policy, detector.scorer = Timed(detector.policy), Timed(detector.scorer) if detector.scorer else None
+    detector.values = Timed(detector.values) if detector.values is not None else None  # what the search calls
     refining = time_forward(detector.refiner.net) if detector.refiner is not None else {"seconds": 0.0}
     detector.net_evals = 0
     results, start = [], time.perf_counter()
@@ -155,7 +156,8 @@ def detection_rate(scenes: Scenes, checkpoint, crop_grid: int, batch: int | None
             results.append((torch.tensor([d.box for d in dets], dtype=torch.float64).reshape(-1, 5),
                             torch.tensor([d.score for d in dets], dtype=torch.float64)))
     total = time.perf_counter() - start
-    calls = detector.policy.seconds + (detector.scorer.seconds if detector.scorer else 0.0) + refining["seconds"]
+    calls = (detector.policy.seconds + (detector.values.seconds if detector.values is not None else 0.0)
+             + (detector.scorer.seconds if detector.scorer else 0.0) + refining["seconds"])
     network = q_forward["seconds"] + (net.classify.seconds if isinstance(net.__dict__.get("classify"), Timed) else 0.0) + refining["seconds"]
     cam = scenes.camera.to("cpu", torch.float64)
     truth = [scenes.gt[k][scenes.valid[k]].to(torch.float64) for k in range(len(scenes))]

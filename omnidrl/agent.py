@@ -14,7 +14,7 @@ whichever recipe trained it.
 from __future__ import annotations
 
 import os
-from typing import Callable
+from typing import Callable, Mapping
 
 import torch
 from tensordict import TensorDictBase
@@ -107,12 +107,10 @@ class Agent:
         ``action`` of the highest value, ``action_value`` and ``chosen_action_value``, as TorchRL's
         ``QValueActor`` writes them (the same numbers, tested), without a TensorDict module's
         per-call bookkeeping: what a detector calls for every step of its search."""
-        network, keys, mask_key = self.network, list(self.in_keys), self.action_mask_key
+        keys, mask_key, q_values = list(self.in_keys), self.action_mask_key, self.greedy_values()
 
         def act(td: TensorDictBase) -> TensorDictBase:
-            values = network(*(td.get(k) for k in keys))
-            if mask_key is not None:
-                values = torch.where(td.get(mask_key), values, torch.finfo(values.dtype).min)
+            values = q_values(td)
             action = (values == values.max(-1, keepdim=True)[0]).to(torch.long)
             td.set("action_value", values)
             td.set("action", action)
@@ -121,6 +119,21 @@ class Agent:
 
         act.in_keys = keys + ([mask_key] if mask_key else [])  # what it reads, as a TensorDict module would say
         return act
+
+    def greedy_values(self) -> Callable[[Mapping[str, Tensor]], Tensor]:
+        """The Q-values (n, 9) the greedy step picks from, as a plain function of the observation's entries (a
+        dict of tensors or a TensorDict: :attr:`in_keys` and, with the no-undo rule, ``action_mask``), forbidden
+        actions at the lowest float: what :meth:`omnidrl.envs.BoxSearchEnv.search` calls."""
+        network, keys, mask_key = self.network, list(self.in_keys), self.action_mask_key
+
+        def q_values(inputs: Mapping[str, Tensor]) -> Tensor:
+            values = network(*(inputs.get(k) for k in keys))
+            if mask_key is not None:
+                values = torch.where(inputs.get(mask_key), values, torch.finfo(values.dtype).min)
+            return values
+
+        q_values.in_keys = keys + ([mask_key] if mask_key else [])
+        return q_values
 
     def to(self, device) -> "Agent":
         self.network.to(device)

@@ -25,7 +25,11 @@
 All frames of a batch are searched at once, in one batched environment, whose crops are
 resampled on the CPU by OpenCV from channels-last uint8 frames (``crop_backend``,
 :data:`DETECT_CROP_BACKEND`: a fraction of a grey level from the float ``grid_sample`` the
-agents train with, and faster). A detection holds
+agents train with, and faster). An agent from a checkpoint is stepped by
+:meth:`~omnidrl.envs.BoxSearchEnv.search`, the environment's own moves and crops without
+TorchRL's step and TensorDicts (the runs :func:`~omnidrl.evaluation.run_pairs` gives, tested),
+and the next batch of the same size (a camera's next frame) is searched in the same
+environment with its images replaced. A detection holds
 the world box ``(ρ, β, z, w, h)`` (see :mod:`omnidrl.geometry`), the floor position
 ``x = ρ cos β, y = ρ sin β`` of the person's feet, the score and the closed image outline in
 pixels (:func:`omnidrl.geometry.box_outline`).
@@ -49,7 +53,7 @@ from torch import Tensor
 from .envs import OmniDetectionEnv
 from .envs.base import CROP_BACKENDS, as_pixels
 from .envs.omni import check_crop_grid
-from .evaluation import run_pairs, score_starts
+from .evaluation import run_pairs
 from .geometry import box_iou, box_mask_windowed, box_outline
 
 # the step limit of each run in recipes/detect.py (the agents train with 100): on synth-multi's test split the shipped
@@ -153,7 +157,9 @@ class Detector:
     Args:
         camera: the frames' calibration (a :class:`~omnidrl.camera.UnifiedCamera`).
         policy: the greedy agent (``pixels`` and the env's extra inputs → one-hot ``action``,
-            ``action_value``), e.g. :attr:`omnidrl.agent.Agent.actor`.
+            ``action_value``), e.g. :attr:`omnidrl.agent.Agent.actor`, run through
+            :func:`~omnidrl.evaluation.run_pairs`; an agent's :meth:`~omnidrl.agent.Agent.greedy_values`
+            set as :attr:`values` (as :meth:`from_checkpoint` does) is run instead, without TensorDicts.
         scorer: P(pedestrian) (N,) of a TensorDict of crops (``pixels``), e.g.
             :meth:`omnidrl.agent.Agent.scorer`; None for agents without a classifier.
         env_options: keyword arguments of :class:`~omnidrl.envs.OmniDetectionEnv` the agent
@@ -231,7 +237,13 @@ class Detector:
         self._iou_camera = camera.to("cpu", torch.float64)
         self.net_evals = 0  # policy and classifier forward passes (per crop) so far
         self.network: torch.nn.Module | None = None  # the agent's network (from_checkpoint)
+        # the greedy policy's Q-values of a dict of observation entries (from_checkpoint: Agent.greedy_values); when
+        # set, runs are searched by BoxSearchEnv.search instead of run_pairs with ``policy``
+        self.values: Callable[[dict], Tensor] | None = None
         self.config: dict = {}
+        # the last batch's environment and what it was built for: the next batch of the same size (a camera's next
+        # frame) is searched in it, its images replaced (every round of a batch searches in one environment)
+        self._last_env: tuple[tuple, OmniDetectionEnv] | None = None
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, camera, *, device: str | torch.device = "cpu",
@@ -273,6 +285,7 @@ class Detector:
         agent.eval()
         # the actor's greedy step as a plain function (the same actions, without a TensorDict module's bookkeeping)
         detector.policy, detector.scorer, detector.network = agent.greedy(), agent.scorer(), agent.network
+        detector.values = agent.greedy_values()  # the search then runs without TensorDicts (BoxSearchEnv.search)
         detector.config = {"run": state["run"], "config": state["config"], "network": state["network"]["class"]}
         return detector
 
@@ -297,6 +310,15 @@ class Detector:
                 keep[torch.arange(b), scores.argmax(1)] = True
         img, start = keep.nonzero(as_tuple=True)
         return torch.stack((img, start), -1)
+
+    def _start_scores(self, env: OmniDetectionEnv, images: Tensor) -> Tensor:
+        """P(pedestrian) (M, K) of the K test starts of frames ``images`` (M,): the crops a reset observes there, all
+        in one call (:func:`~omnidrl.evaluation.score_starts` gives the same through the env's resets)."""
+        k = env.num_starts
+        if self.scorer is None:
+            return torch.zeros(images.numel(), k)
+        td = TensorDict({"pixels": env.start_pixels(images)}, batch_size=[images.numel() * k], device=env.device)
+        return self.scorer(td).reshape(images.numel(), k).float().cpu()
 
     def _proposal_scores(self, env: OmniDetectionEnv, boxes: Tensor, images: Tensor, confidence: Tensor) -> Tensor:
         if self.scorer is None:
@@ -344,23 +366,32 @@ class Detector:
                 f"frames are {frames.shape[-1]}x{frames.shape[-2]} pixels but the calibration is for "
                 f"{self.camera.width}x{self.camera.height}"
             )
-        frames = frames.clone(memory_format=torch.channels_last)  # blacked out in place; OpenCV reads channels-last
         b = frames.shape[0]
+        key = (tuple(frames.shape), id(self.camera), self.crop_backend, self.num_envs, self.crop_grid, repr(self.env_options),
+               str(self.device))
+        if self._last_env is not None and self._last_env[0] == key:  # frame after frame: the last environment, new images
+            env = self._last_env[1]
+            env.replace_images(frames.to(env.device))
+        else:  # frames copied: they are blacked out in place, and OpenCV reads them channels-last
+            env = self._env(frames.clone(memory_format=torch.channels_last))
+            self._last_env = (key, env)
         found: list[list[Detection]] = [[] for _ in range(b)]
         kept_boxes: list[list[Tensor]] = [[] for _ in range(b)]
         kept_rects: list[list[Tensor]] = [[] for _ in range(b)]
         active = torch.ones(b, dtype=torch.bool)  # frames still searched: the last round found someone new there
-        env = self._env(frames)  # one environment for every round: inhibition of return blacks out its images
         for r in range(self.rounds):
             live = active.nonzero().flatten()
-            scores = score_starts(env, self.scorer, images=live)
+            scores = self._start_scores(env, live)
             if self.scorer is not None:
                 self.net_evals += live.numel() * env.num_starts
             pairs = self._pairs(scores, first_round=r == 0)
             if pairs.numel() == 0:
                 break
             pairs[:, 0] = live[pairs[:, 0]]  # rows of the live frames -> frame indices
-            res = run_pairs(env, self.policy, pairs, skip_idle=self.skip_idle)
+            if self.values is not None and self.skip_idle:
+                res = env.search(self.values, pairs)
+            else:
+                res = run_pairs(env, self.policy, pairs, skip_idle=self.skip_idle)
             self.net_evals += int(res["steps"].sum())
             hit = res["triggered"]
             if not hit.any():

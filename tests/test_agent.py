@@ -698,3 +698,38 @@ def test_greedy_step_is_the_actors(env, no_undo):
     with torch.no_grad():
         probs = agent.scorer()(td)
         assert torch.allclose(probs, torch.softmax(net.classify(td["pixels"]), -1)[:, 1]) and probs.shape == (4,)
+
+
+def _search_env(cam, images, gt, no_undo, **kwargs):
+    return OmniDetectionEnv(cam, images, gt, gt[..., 0] > 0, num_envs=4, crop_size=48,
+                            history_length=2, box_features=True, no_undo=no_undo, mode="eval", share_images=True,
+                            crop_backend="opencv", crop_bounds=False, **kwargs)
+
+
+@pytest.mark.parametrize("no_undo", [False, True])
+def test_advance_and_policy_inputs_are_the_envs_step_and_observation(env, no_undo):
+    """BoxSearchEnv.advance moves the slots as TorchRL's step does (boxes, step counts, history, the no-undo rule's
+    last moves; triggers and truncation) and policy_inputs gives the observation's entries the policy reads,
+    bit for bit, for actions that include forbidden moves, refused moves and triggers."""
+    a = _search_env(env.camera, env.data_images[:2], env.data_boxes[:2], no_undo, max_steps=4)
+    b = _search_env(env.camera, env.data_images[:2], env.data_boxes[:2], no_undo, max_steps=4)
+    td = a.reset()
+    b._load_slots(torch.arange(4))
+    rows = torch.arange(4)
+    actions = torch.tensor([[0, 2, 4, 6], [1, 3, 5, 7], [2, 8, 0, 0], [1, 3, 6, 4]])
+    triggers = []
+    for step, action in enumerate(actions):
+        got = b.policy_inputs(rows)
+        for key in ("pixels", "action_history", "box_features") + (("action_mask",) if no_undo else ()):
+            assert torch.equal(got[key], td[key]), (step, key)
+        nxt = a.step(td.set("action", torch.nn.functional.one_hot(action, NUM_ACTIONS)))["next"]
+        trigger, truncated = b.advance(rows, action)
+        triggers.append(int(trigger.sum()))
+        assert torch.equal(trigger, nxt["terminated"].reshape(4)) and torch.equal(truncated, nxt["truncated"].reshape(4))
+        for name in ("box", "step_count", "history", "last_move"):
+            assert torch.equal(getattr(b, name), getattr(a, name)), (step, name)
+        td = nxt.exclude("reward", "done", "terminated", "truncated")
+    assert triggers == [0, 0, 1, 0] and truncated.all()  # the fourth step runs every slot out (step() does not reset)
+    if no_undo:
+        assert not td["action_mask"].all()
+

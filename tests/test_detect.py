@@ -537,3 +537,65 @@ def test_detect_max_steps_caps_every_run(workspace, cam):
     m = run_detect("--checkpoint", workspace / "multitask-omni.pt", "--input", workspace / "frames", "--calibration",
                    workspace / "calibration.yaml", "--out", out, "--max-steps", 5)
     assert json.loads((out / "metrics.json").read_text())["max_steps"] == 5 and m["frames"] == 3
+
+
+def test_detector_search_without_tensordicts_is_run_pairs():
+    """The shipped agent (no-undo rule, rings of starts) on rendered scenes: BoxSearchEnv.search, which the detector
+    runs, gives every run what run_pairs gives through TorchRL's step with skip_idle (the same triggers and step
+    counts, boxes and trigger values), with more runs than slots; the detections are those of the TensorDict path;
+    search is refused outside eval mode and with continue_after_trigger."""
+    from omnidrl.data.render import RenderConfig, SceneRenderer, synthetic_camera
+    from omnidrl.evaluation import run_pairs
+    from omnidrl.pretrained import pretrained_path
+
+    camera = synthetic_camera(256)
+    renderer = SceneRenderer(camera, RenderConfig(image_size=(256, 256)))
+    frames = torch.stack([renderer.render(i).image for i in range(2)])
+    detector = Detector.from_checkpoint(pretrained_path("catadioptric"), camera, max_steps=40)
+    env = detector._env(frames.clone(memory_format=torch.channels_last))
+    pairs = torch.stack(torch.meshgrid(torch.arange(2), torch.arange(env.num_starts), indexing="ij"), -1).reshape(-1, 2)
+    assert env.no_undo and pairs.shape[0] > 2 * env.num_envs
+    with torch.no_grad():
+        want = run_pairs(env, detector.policy, pairs, skip_idle=True)
+        got = env.search(detector.values, pairs)
+    assert 0 < int(got["triggered"].sum()) < pairs.shape[0] and (got["steps"][~got["triggered"]] == 40).all()
+    assert torch.equal(got["triggered"], want["triggered"]) and torch.equal(got["steps"], want["steps"])
+    torch.testing.assert_close(got["box"], want["box"], rtol=0, atol=1e-5)
+    torch.testing.assert_close(got["confidence"], want["confidence"], rtol=0, atol=1e-4)
+    fast = detector.detect(frames)
+    detector.values = None  # the TensorDict path: run_pairs with the greedy policy
+    slow = detector.detect(frames)
+    assert [len(d) for d in fast] == [len(d) for d in slow] and sum(len(d) for d in fast) > 0
+    for a, b in zip(sum(fast, []), sum(slow, [])):
+        assert a.score == pytest.approx(b.score, abs=1e-5) and np.allclose(a.box, b.box, atol=1e-5)
+    gt = torch.zeros(2, 1, 5)
+    with pytest.raises(ValueError, match="eval mode"):
+        OmniDetectionEnv(camera, frames, gt, torch.zeros(2, 1, dtype=torch.bool), num_envs=2).search(detector.values, pairs)
+    with pytest.raises(ValueError, match="continue_after_trigger"):
+        OmniDetectionEnv(camera, frames, gt, torch.zeros(2, 1, dtype=torch.bool), num_envs=2, mode="eval",
+                         continue_after_trigger=True).search(detector.values, pairs)
+
+
+def test_detector_frame_after_frame_reuses_its_environment():
+    """Frames searched one by one (a camera) reuse the last frame's environment with the new image in it (the
+    last frame's inhibition of return gone): the detections of a detector that builds a new one for every frame."""
+    from omnidrl.data.render import RenderConfig, SceneRenderer, synthetic_camera
+    from omnidrl.pretrained import pretrained_path
+
+    camera = synthetic_camera(256)
+    renderer = SceneRenderer(camera, RenderConfig(image_size=(256, 256), num_people=(2, 3)))
+    frames = [renderer.render(10 + i).image[None] for i in range(3)]
+    detector = Detector.from_checkpoint(pretrained_path("catadioptric"), camera, max_steps=40)
+    reused, fresh, envs = [], [], set()
+    for frame in frames:
+        reused.append(detector.detect(frame)[0])
+        envs.add(id(detector._last_env[1]))
+    for frame in frames:
+        detector._last_env = None
+        fresh.append(detector.detect(frame)[0])
+    assert len(envs) == 1 and sum(len(d) for d in reused) >= 3
+    for a, b in zip(reused, fresh):
+        assert [(d.box, d.score, d.search_round) for d in a] == [(d.box, d.score, d.search_round) for d in b]
+    detector.crop_backend = "kornia"  # another setting: a new environment
+    detector.detect(frames[0])
+    assert id(detector._last_env[1]) not in envs

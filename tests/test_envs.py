@@ -353,6 +353,49 @@ def test_evaluation_starts_reuse_their_sampling_positions(cam, backend):
     assert env._start_positions is not None and (env.step_count.flatten() == 0).sum() == 0
 
 
+@pytest.mark.parametrize("backend, mode", [("kornia", "rectified"), ("opencv", "rectified"), ("kornia", "enclosing")])
+def test_start_pixels_are_what_resets_observe(cam, backend, mode):
+    """start_pixels crops every test start of the given images at once (from the projected start positions where
+    the env keeps them): the pixels evaluation resets observe at those (image, start) pairs."""
+    from omnidrl.evaluation import score_starts
+
+    images = _smooth_images(3, SIZE, SIZE, seed=4).add(0.5).to(torch.uint8)
+    env = OmniDetectionEnv(cam, images, torch.zeros(3, 1, 5), torch.zeros(3, 1, dtype=torch.bool), num_envs=5, mode="eval",
+                           crop_size=24, crop_mode=mode, crop_grid=8, crop_backend=backend, share_images=True,
+                           start_rho=(1.5, 3.0), num_starts=4)
+    seen = []
+    score_starts(env, lambda td: seen.append(td["pixels"].clone()) or torch.zeros(td.shape[0]), images=torch.tensor([2, 0]))
+    k = env.num_starts
+    want = torch.cat(seen)[: 2 * k]
+    got = env.start_pixels(torch.tensor([2, 0]))
+    assert got.dtype == torch.uint8 and got.shape == (2 * k, 3, 24, 24) and float(got.float().std()) > 10
+    assert torch.equal(got, want)
+
+
+@pytest.mark.parametrize("backend", ["kornia", "opencv"])
+def test_replace_images_observes_as_a_new_environment(cam, backend):
+    """An environment without people given new images of the same shape observes what one built on them does (its
+    start positions kept); refused for an environment with people and for images of another shape or dtype."""
+    first, second = (_smooth_images(2, SIZE, SIZE, seed=s).add(0.5).to(torch.uint8) for s in (1, 2))
+    none, no = torch.zeros(2, 1, 5), torch.zeros(2, 1, dtype=torch.bool)
+    kwargs = dict(num_envs=3, mode="eval", crop_size=24, crop_grid=8, crop_backend=backend, share_images=True)
+    reused = OmniDetectionEnv(cam, first.clone(), none, no, **kwargs)
+    reused.reset()
+    reused.black_out(0, torch.ones(SIZE, SIZE, dtype=torch.bool))  # a detector's inhibition of return, undone by new images
+    reused.replace_images(second)
+    fresh = OmniDetectionEnv(cam, second.clone(), none, no, **kwargs)
+    a, b = reused.reset(), fresh.reset()
+    assert torch.equal(a["pixels"], b["pixels"]) and torch.equal(reused.images, fresh.images)
+    assert torch.equal(reused.start_pixels(torch.arange(2)), fresh.start_pixels(torch.arange(2)))
+    with pytest.raises(ValueError, match=r"images must be uint8 \(2, 3, 160, 160\)"):
+        reused.replace_images(second[:1])
+    with pytest.raises(ValueError, match="images must be uint8"):
+        reused.replace_images(second.float())
+    with pytest.raises(ValueError, match="people belong to its images"):
+        OmniDetectionEnv(cam, first, torch.tensor([[PERSON], [OTHER]]), torch.ones(2, 1, dtype=torch.bool), **kwargs
+                         ).replace_images(second)
+
+
 def test_the_opencv_backend_is_refused_off_the_cpu(cam):
     img = torch.zeros(1, 3, SIZE, SIZE, dtype=torch.uint8)
     with pytest.raises(ValueError, match="runs on the CPU only"):

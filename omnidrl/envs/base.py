@@ -50,7 +50,7 @@ and the start boxes. Observations (all in the root of the TensorDict):
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -255,6 +255,23 @@ class BoxSearchEnv(EnvBase):
         if self.crop_backend == "opencv":
             return self.data_images.contiguous(memory_format=torch.channels_last)
         return self.data_images.to(torch.float32)
+
+    def replace_images(self, images: Tensor) -> None:
+        """Put ``images`` (M, 3, H, W) uint8, of the dataset images' shape, in their place (copied in, and into the
+        shared copy the crops read): a detector's next batch of frames in the same environment, whose specs, start
+        boxes and projected start positions stay. For environments without people only (theirs belong to the
+        images they came with); every slot reads the new images from its next reset on, and evaluation resets
+        walk their (image, start) pairs from the first again."""
+        if bool(self.data_valid.any()):
+            raise ValueError("replace_images: this environment's people belong to its images; build a new environment")
+        if not isinstance(images, Tensor) or images.dtype != torch.uint8 or images.shape != self.data_images.shape:
+            got = f"{images.dtype} {tuple(images.shape)}" if isinstance(images, Tensor) else type(images).__name__
+            raise ValueError(f"images must be uint8 {tuple(self.data_images.shape)} like the environment's, got {got}")
+        self.data_images.copy_(images)
+        if self._shared is not None and self._shared is not self.data_images:
+            self._shared.copy_(images)
+        self._images_stale[:] = True
+        self._eval_counter = 0
 
     def black_out(self, image: int, mask: Tensor) -> None:
         """Black out the pixels ``mask`` (H, W) bool of dataset image ``image``, in place (its
@@ -562,6 +579,103 @@ class BoxSearchEnv(EnvBase):
         self._eval_pairs = pairs
         self._eval_counter = 0
 
+    # ------------------------------------------------------------------ a search without TensorDicts
+    def policy_inputs(self, rows: Tensor) -> dict[str, Tensor]:
+        """What a policy reads of the observation of slots ``rows`` (n,), computed for those slots only and
+        without a TensorDict: ``pixels`` (uint8) and, where the environment observes them,
+        ``action_history``, ``box_features`` and ``action_mask``: the values :meth:`_observe` writes."""
+        box = self.box[rows]
+        if self.share_images:
+            source, index = self._shared, self.image_index[rows]
+        else:
+            source, index = self.images_float, rows
+        crops, _ = self._crop_observation(box, source, index, rows)
+        out = {"pixels": as_pixels(crops)}
+        if self.history_length:
+            out["action_history"] = self.history[rows, : self.history_length].flatten(1)
+        if self.use_box_features:
+            out["box_features"] = self.normalise_box(box).to(torch.float32)
+        if self.no_undo:
+            out["action_mask"] = self.action_mask(rows)
+        return out
+
+    def start_pixels(self, images: Tensor) -> Tensor:
+        """The ``pixels`` (M·K, 3, S, S) a reset observes at each of the K test starts of dataset images ``images``
+        (M,), image-major: every start of a frame in one call, for scoring them (uint8)."""
+        starts = self.test_starts().to(self.device)
+        idx = images.to(self.device).repeat_interleave(starts.shape[0])
+        crops, _ = self.crop(starts.repeat(images.numel(), 1), self.crop_images(), idx, idx)
+        return as_pixels(crops)
+
+    def advance(self, rows: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
+        """Take ``action`` (n,) (indices) in slots ``rows`` (n,) as :meth:`_step` does (the move, the no-undo rule,
+        the step count and the action history), without rewards, targets or observations; returns
+        ``(triggered, truncated)`` (n,) bool. Not with ``continue_after_trigger``, whose trigger restarts the run."""
+        if self.continue_after_trigger:
+            raise ValueError("advance runs one search a slot: not with continue_after_trigger")
+        box = self.box[rows]
+        trigger = action == TRIGGER
+        new_box = self.apply_action(box, action, rows)
+        if self.no_undo:
+            inv = self._reverse_of_last(rows)
+            forbidden = (inv >= 0) & (action == inv)
+            new_box = torch.where(forbidden[:, None], box, new_box)
+            applied = (new_box != box).any(-1) & ~trigger
+            self.last_move[rows] = torch.where(applied, action, self.last_move[rows])
+        self.box[rows] = torch.where(trigger[:, None], box, new_box)
+        self.step_count[rows] += 1
+        if self.history_length:
+            history = torch.roll(self.history[rows], 1, dims=1)
+            history[:, 0] = torch.nn.functional.one_hot(action, NUM_ACTIONS).to(history.dtype)
+            self.history[rows] = history
+        truncated = (self.step_count[rows, 0] >= self.max_steps) & ~trigger
+        return trigger, truncated
+
+    def search(self, values: Callable[[dict[str, Tensor]], Tensor], pairs: Tensor) -> dict[str, Tensor]:
+        """Run a greedy policy from each (image, start) pair (R, 2) until it triggers or the run is truncated, as
+        :func:`omnidrl.evaluation.run_pairs` with ``skip_idle`` does through TorchRL's ``step`` and TensorDicts,
+        here with :meth:`policy_inputs` and :meth:`advance` (the same runs, tested; what a detector calls).
+
+        ``values(inputs)`` gives the Q-values (n, 9) of :meth:`policy_inputs`, forbidden actions already at the
+        lowest value (e.g. :meth:`omnidrl.agent.Agent.greedy_values`); the action is the first highest. Slots
+        take the pairs in order as runs finish; once fewer runs are left than slots the spare ones sit idle.
+        Returns per-run tensors (R, …): ``triggered``, ``steps``, ``box`` (the last box) and ``confidence``
+        (the trigger's value at the last step). Evaluation mode only."""
+        if self.mode != "eval":
+            raise ValueError("search walks (image, start) pairs: the environment must be in eval mode")
+        if self.continue_after_trigger:
+            raise ValueError("search runs one search a slot: not with continue_after_trigger")
+        r = pairs.shape[0]
+        self.set_eval_pairs(pairs)
+        out = {"triggered": torch.zeros(r, dtype=torch.bool), "steps": torch.zeros(r, dtype=torch.long),
+               "box": torch.zeros(r, self.box_dim), "confidence": torch.full((r,), math.nan)}
+        n = self.num_envs
+        rows = torch.arange(min(n, r), device=self.device)  # the slots holding a run
+        run = torch.arange(rows.numel())  # which run each of them holds
+        next_run = rows.numel()
+        self._load_slots(rows)
+        while rows.numel():
+            q = values(self.policy_inputs(rows))
+            action = q.argmax(-1)
+            trigger, truncated = self.advance(rows, action)
+            done = (trigger | truncated).cpu()
+            if not bool(done.any()):
+                continue
+            ended, finished = rows[done.to(rows.device)], run[done]
+            out["triggered"][finished] = trigger.cpu()[done]
+            out["steps"][finished] = self.step_count[ended, 0].cpu()
+            out["box"][finished] = self.box[ended].cpu().to(out["box"].dtype)
+            out["confidence"][finished] = q[:, TRIGGER].float().cpu()[done]
+            more = min(int(done.sum()), r - next_run)  # runs still to start: in the first slots that ended
+            if more:
+                self._load_slots(ended[:more])
+                run[done.nonzero().flatten()[:more]] = torch.arange(next_run, next_run + more)
+                next_run += more
+            keep = ~done
+            keep[done.nonzero().flatten()[:more]] = True
+            rows, run = rows[keep.to(rows.device)], run[keep]
+        return out
+
     # ------------------------------------------------------------------ EnvBase API
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         mask = None
@@ -676,12 +790,12 @@ def _sample_opencv(images: Tensor, grid: Tensor, slots: Tensor) -> Tensor:
         raise ValueError(f"the opencv crop backend reads CPU images of at most 4 channels, got {c} on {images.device}")
     buf = np.empty((n * h, w, c), dtype=torch.empty(0, dtype=images.dtype).numpy().dtype)
     if n:
-        order = torch.argsort(slots, stable=True)
-        in_order = bool((order == torch.arange(n)).all())
+        in_order = n == 1 or bool((slots[1:] >= slots[:-1]).all())  # a search's rows mostly are (one frame: always)
+        order = None if in_order else torch.argsort(slots, stable=True)
         g = (grid if in_order else grid[order]).detach().to(torch.float32)
         u = g[..., 0].add(1.0).mul_(0.5 * (width - 1)).reshape(n * h, w).numpy()
         v = g[..., 1].add(1.0).mul_(0.5 * (height - 1)).reshape(n * h, w).numpy()
-        distinct, counts = torch.unique_consecutive(slots[order], return_counts=True)
+        distinct, counts = torch.unique_consecutive(slots if in_order else slots[order], return_counts=True)
         first = 0
         for image, k in zip(distinct.tolist(), counts.tolist()):
             src = images[image].permute(1, 2, 0)

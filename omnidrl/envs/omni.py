@@ -50,7 +50,7 @@ from torch import Tensor
 
 from ..camera import CameraModel
 from ..geometry import box_corners, box_image_bounds, box_mask, box_outline_area, box_overlap
-from .base import BoxSearchEnv, crop_rectangles, evenly_spaced_angles, parse_bounds, sample_grid
+from .base import BoxSearchEnv, as_pixels, crop_rectangles, evenly_spaced_angles, parse_bounds, sample_grid
 
 __all__ = ["OmniDetectionEnv", "OMNI_ACTION_NAMES"]
 
@@ -412,14 +412,26 @@ class OmniDetectionEnv(BoxSearchEnv):
         if not bool(at.any()):
             return super()._crop_observation(box, images, slots, rows)
         s, c, lattice = self.crop_size, self.crop_context, self.crop_grid
-        if self._start_positions is None:
-            self._start_positions = self.rectified_positions(self._starts.to(self.device), None, s, c, lattice)
-        positions = self._start_positions[self.start_index[rows]]
+        positions = self._starts_positions()[self.start_index[rows]]
         if not bool(at.all()):
             moved = (~at).nonzero().flatten()
             positions[moved] = self.rectified_positions(box[moved], None, s, c, lattice)
         bounds = box_image_bounds(self.cameras[0], box) if self.observe_bounds else None
         return sample_grid(images, positions, slots, self.crop_backend), bounds
+
+    def start_pixels(self, images: Tensor) -> Tensor:
+        if self.mode != "eval" or self.crop_mode != "rectified" or self.camera_index is not None:
+            return super().start_pixels(images)
+        positions = self._starts_positions()
+        idx = images.to(self.device).repeat_interleave(positions.shape[0])
+        return as_pixels(sample_grid(self.crop_images(), positions.repeat(images.numel(), 1, 1, 1), idx, self.crop_backend))
+
+    def _starts_positions(self) -> Tensor:
+        """The rectified crops' sampling positions of the test starts (K, S, S, 2), projected once."""
+        if self._start_positions is None:
+            self._start_positions = self.rectified_positions(self._starts.to(self.device), None, self.crop_size,
+                                                             self.crop_context, self.crop_grid)
+        return self._start_positions
 
     def normalise_box(self, box: Tensor) -> Tensor:
         norm = lambda x, b: 2 * (x - b[0]) / (b[1] - b[0]) - 1  # noqa: E731
