@@ -107,6 +107,7 @@ class BufferConfig:
 class LossConfig:
     gamma: float = _f(0.9, "discount factor")
     target_update: int = _f(1_000, "C: updates between hard target-network updates")
+    n_steps: int = _f(1, "n of the n-step returns stored for the TD target (1: one-step, the paper's)")
     expert_margin: float = _f(0.0, "weight of DQfD's large-margin loss on the oracle's labels (0: off)")
     cls_mode: str = _f("alternate", "classifier steps: 'alternate' with the DQN step (the paper) or 'sum' of the losses")
     cls_weight: float = _f(1.0, "weight of the classification loss")

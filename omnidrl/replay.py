@@ -21,10 +21,11 @@ from tqdm.auto import tqdm
 
 from .config import Config
 
-__all__ = ["REPLAY_KEYS", "replay_view", "SumTree", "MinTree", "TorchPrioritizedSampler", "make_start_crops",
-           "start_crops_per_batch"]
+__all__ = ["REPLAY_KEYS", "replay_view", "n_step_returns", "SumTree", "MinTree", "TorchPrioritizedSampler",
+           "make_start_crops", "start_crops_per_batch"]
 
-REPLAY_KEYS = ("pixels", "action_history", "box_features", "action_mask", "person_coverage", "action", "expert_action", "iou")
+REPLAY_KEYS = ("pixels", "action_history", "box_features", "action_mask", "person_coverage", "action", "expert_action", "iou",
+               "steps_to_next_obs")
 _NEXT_KEYS = ("pixels", "action_history", "box_features", "action_mask", "reward", "done", "terminated", "truncated")
 
 
@@ -33,6 +34,48 @@ def replay_view(data: TensorDictBase) -> TensorDictBase:
     root = [k for k in REPLAY_KEYS if k in data.keys()]
     nxt = [("next", k) for k in _NEXT_KEYS if k in data["next"].keys()]
     return data.select(*root, *nxt)
+
+
+def n_step_returns(data: TensorDictBase, n: int, gamma: float) -> TensorDictBase:
+    """Collected transitions (..., T) (the last dimension time, as a collector's batch of a batched environment)
+    as n-step transitions: the reward of step t becomes ``r_t + γ r_{t+1} + … + γ^{m-1} r_{t+m-1}`` and every other
+    ``next`` entry (observation, ``done``, ``terminated``, ``truncated``) that of step ``t+m-1``, where ``m`` (at
+    most ``n``) stops at the episode's end (a step that is done) and at the end of the batch;
+    ``steps_to_next_obs`` = m, from which TorchRL's TD(0) estimator discounts the bootstrapped value by γ^m
+    (``n`` = 1: the transitions as they are, with m = 1). A new TensorDict; ``data`` is left as it was.
+
+    (TorchRL's ``MultiStep`` post-processor keeps step t's own ``done`` beside the shifted observation, so a
+    transition that runs into the end of its episode would bootstrap from the terminal observation; here the
+    flags move with it.)"""
+    if int(n) != n or n < 1:
+        raise ValueError(f"n must be an integer >= 1, got {n!r}")
+    if not 0 < gamma <= 1:
+        raise ValueError(f"gamma must be in (0, 1], got {gamma!r}")
+    lead = data if data.ndim >= 2 else data.unsqueeze(0)
+    t_len = lead.shape[-1]
+    nxt = lead.get("next")
+    done = nxt.get("done").reshape(*lead.shape)
+    reward = nxt.get("reward")
+    t = torch.arange(t_len, device=done.device)
+    # m: steps until (and including) the first done step, at most n, within the batch
+    steps = torch.ones(*lead.shape, dtype=torch.long, device=done.device)
+    open_ = ~done  # whether the transition's lookahead may still go on
+    summed = reward.clone()
+    for k in range(1, int(n)):
+        later = (t + k).clamp_max(t_len - 1)
+        can = open_ & (t + k < t_len)[(None,) * (lead.ndim - 1)]
+        r_k = reward.gather(lead.ndim - 1, later.expand(*lead.shape).reshape(*lead.shape, *([1] * (reward.ndim - lead.ndim)))
+                            .expand_as(reward))
+        summed = torch.where(can.reshape(*can.shape, *([1] * (reward.ndim - lead.ndim))), summed + gamma ** k * r_k, summed)
+        steps = torch.where(can, steps + 1, steps)
+        open_ = can & ~done.gather(lead.ndim - 1, later.expand(*lead.shape))
+    index = t.expand(*lead.shape) + steps - 1  # the step whose next entries the transition takes
+    out = lead.clone(False)
+    shifted = nxt.exclude("reward").apply(lambda x: x.gather(lead.ndim - 1, index.reshape(*index.shape, *([1] * (x.ndim - lead.ndim)))
+                                                              .expand_as(x)))
+    out.set("next", shifted.set("reward", summed))
+    out.set("steps_to_next_obs", steps.reshape(*lead.shape, 1))
+    return out if data.ndim >= 2 else out.squeeze(0)
 
 
 # ---------------------------------------------------------------------- priorities

@@ -39,7 +39,7 @@ from .envs.factory import first_images, make_env
 from .evaluation import evaluate, format_paper_table
 from .io import write_json
 from .objectives import dqn_loss_with_values
-from .replay import replay_view
+from .replay import n_step_returns, replay_view
 from .run import RunFolder
 
 __all__ = ["Learner", "Trainer", "Evaluator", "log_collected", "stop_on_signals", "StopRequest"]
@@ -322,6 +322,9 @@ class Trainer:
                 import ray  # noqa: F401
             except ImportError:
                 raise ValueError("--collector ray needs Ray: pip install 'omnidrl[distributed]'") from None
+        n = self.config.loss.n_steps
+        if isinstance(n, bool) or int(n) != n or n < 1:
+            raise ValueError(f"loss.n_steps must be an integer >= 1, got {n!r}")
         remote = self._remote = self.workers > 1 or self.collector == "ray"
         if remote and any(isinstance(m, GreedyIoUPolicy) for m in self.policy.modules()):
             raise ValueError("with workers > 1 the oracle cannot be a policy module (it reads the environment of this "
@@ -373,9 +376,17 @@ class Trainer:
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             demos = self.env.rollout(expert.demo_frames // self.env.num_envs + 1, self.demonstrations, break_when_any_done=False)
         demos.set("expert_action", demos.get("action"))
-        self.buffer.extend(replay_view(demos.reshape(-1))[: expert.demo_frames])
+        self.buffer.extend(self._replay(demos)[: expert.demo_frames])
         for _ in tqdm(range(expert.pretrain_updates), desc="pre-training on demonstrations", unit="update", disable=not self.progress):
             self.update(self.buffer.sample().to(self.device))
+
+    def _replay(self, data: TensorDictBase) -> TensorDictBase:
+        """What of collected (or demonstrated) transitions (..., T) the buffer stores, flat: with
+        ``config.loss.n_steps`` > 1 as n-step transitions (:func:`~omnidrl.replay.n_step_returns`)."""
+        n = self.config.loss.n_steps
+        if n > 1:
+            data = n_step_returns(data, n, self.config.loss.gamma)
+        return replay_view(data.reshape(-1))
 
     def _point(self, metrics: dict) -> dict:
         return {"frames": self.frames, "updates": self.updates, "seconds": round(self.elapsed(), 1),
@@ -430,7 +441,7 @@ class Trainer:
                     bar.update(data.numel())
                     if not self._remote and self.logger is not None:  # (remote envs' images are not here)
                         log_collected(self.logger, self.env, data if data.ndim == 2 else data.unsqueeze(0), self.frames)
-                    self.buffer.extend(replay_view(data.reshape(-1)))
+                    self.buffer.extend(self._replay(data))
                     for module in self.schedules.values():
                         module.step(data.numel())
                     if len(self.buffer) >= train.warmup_frames:

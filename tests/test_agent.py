@@ -733,3 +733,31 @@ def test_advance_and_policy_inputs_are_the_envs_step_and_observation(env, no_und
     if no_undo:
         assert not td["action_mask"].all()
 
+
+
+def test_n_step_transitions_discount_the_bootstrap_by_gamma_to_the_m(env, batch):
+    """With steps_to_next_obs = m in a transition, the recipes' Double-DQN loss bootstraps with γ^m: each sample's
+    TD error is the one a loss built with discount γ^m gives the same transition without the key."""
+    torch.manual_seed(0)
+    net = make_network("multitask", env, preset())
+    actor = make_actor(net, env)
+    gamma = 0.8
+    data = batch.clone()
+    data["next", "reward"] = torch.linspace(-1, 2, data.shape[0])[:, None]
+    data["next", "terminated"][:] = False  # every sample bootstraps
+    data["next", "done"][:] = False
+    steps = torch.tensor([1, 2, 3] * 5 + [2])[:, None]
+    errors = {}
+    for m in (1, 2, 3):
+        loss = DQNLoss(actor, loss_function="l2", delay_value=True, double_dqn=True, action_space="one-hot")
+        loss.make_value_estimator(gamma=gamma ** m)
+        plain = data.clone()
+        loss(plain)
+        errors[m] = plain["td_error"]
+    loss = DQNLoss(actor, loss_function="l2", delay_value=True, double_dqn=True, action_space="one-hot")
+    loss.make_value_estimator(gamma=gamma)
+    mixed = data.clone().set("steps_to_next_obs", steps)
+    loss(mixed)
+    want = torch.stack([errors[int(m)][i] for i, m in enumerate(steps.flatten())])
+    torch.testing.assert_close(mixed["td_error"], want)
+    assert not torch.allclose(errors[1], errors[3])  # the discount matters for these values

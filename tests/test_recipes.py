@@ -76,7 +76,7 @@ def runs(tmp_path_factory, write_tiny_dataset):
     smoke = ("--preset", "smoke", "--data", data, "--no-progress")
     # the multitask run doubles as the first half of the resume test: the critical path, at full priority
     r.start("multitask", "multitask_ddqn.py", *smoke, "--frames", 48, "--out", base / "multitask", *OVERRIDES)
-    r.start("ddqn", "ddqn.py", *smoke, "--frames", 16, "--out", base / "ddqn", background=True)
+    r.start("ddqn", "ddqn.py", *smoke, "--frames", 16, "--out", base / "ddqn", "--set", "n_steps=3", background=True)
     r.start("caicedo", "caicedo.py", *smoke, "--frames", 16, "--out", base / "caicedo", background=True)
     r.start("caicedo_unwarp", "caicedo.py", *smoke, "--frames", 16, "--unwarp", "--out", base / "caicedo_unwarp", background=True)
     r.start("oracle", "evaluate.py", "--policy", "oracle", "--preset", "smoke", "--data", data, "--out", base / "oracle", background=True)
@@ -172,6 +172,7 @@ def test_ddqn_smoke(runs):
     state = check_training_run(runs.base / "ddqn", 16)
     assert state["network"]["class"] == "omnidrl.modules.networks:DQNNet"
     assert not any(k.startswith("cls_") for k in state["network"]["state_dict"])  # no classification branch
+    assert state["config"]["loss"]["n_steps"] == 3 and state["training"]["updates"] > 0  # trained on 3-step returns
 
 
 def test_caicedo_smoke(runs):

@@ -126,3 +126,38 @@ def test_photometric_augment_keeps_shapes_and_changes_crops():
     assert torch.equal(PhotometricAugment(0.0)(before.clone())["pixels"], before["pixels"])
     with pytest.raises(ValueError, match="strength"):
         PhotometricAugment(1.5)
+
+
+def _episodes(rewards, done, trailing=True):
+    """A collected batch (E, T) whose ``next`` observation of step t is t + 1 (and the env's index times 100)."""
+    rewards, done = torch.as_tensor(rewards, dtype=torch.float32), torch.as_tensor(done, dtype=torch.bool)
+    e, t = rewards.shape
+    obs = torch.arange(t)[None].expand(e, t) + 100 * torch.arange(e)[:, None]
+    shape = (e, t, 1) if trailing else (e, t)
+    nxt = TensorDict({"pixels": (obs + 1).float().reshape(e, t, 1), "reward": rewards.reshape(shape), "done": done.reshape(shape),
+                      "terminated": done.reshape(shape).clone(), "truncated": torch.zeros(shape, dtype=torch.bool)}, [e, t])
+    return TensorDict({"pixels": obs.float().reshape(e, t, 1), "action": torch.zeros(e, t, 9), "next": nxt}, [e, t])
+
+
+def test_n_step_returns_by_hand():
+    """Sums of discounted rewards up to n steps that stop at an episode's end and at the batch's, the next entries
+    (flags included) of the step they stop at, steps_to_next_obs; n = 1 changes nothing; the input is kept."""
+    from omnidrl.replay import n_step_returns
+
+    data = _episodes([[1, 2, 3, 4, 5, 6], [10, 20, 30, 40, 50, 60]], [[0, 0, 1, 0, 0, 0], [1, 0, 0, 0, 1, 0]])
+    before = data.clone()
+    out = n_step_returns(data, 3, 0.5)
+    assert out["next", "reward"][0].flatten().tolist() == [1 + 1 + 0.75, 2 + 1.5, 3, 4 + 2.5 + 1.5, 5 + 3, 6]
+    assert out["next", "reward"][1].flatten().tolist() == [10, 20 + 15 + 10, 30 + 20 + 12.5, 40 + 25, 50, 60]
+    assert out["steps_to_next_obs"].squeeze(-1).tolist() == [[3, 2, 1, 3, 2, 1], [1, 3, 3, 2, 1, 1]]
+    assert out["next", "pixels"].squeeze(-1).tolist() == [[3, 3, 3, 6, 6, 6], [101, 104, 105, 105, 105, 106]]
+    assert out["next", "terminated"].squeeze(-1).tolist() == [[True] * 3 + [False] * 3, [True, False, True, True, True, False]]
+    assert torch.equal(out["pixels"], data["pixels"]) and torch.equal(out["action"], data["action"])
+    assert all(torch.equal(data[k], before[k]) for k in before.keys(True, True))
+    one = n_step_returns(data, 1, 0.5)
+    assert all(torch.equal(one[k], data[k]) for k in data.keys(True, True)) and (one["steps_to_next_obs"] == 1).all()
+    flat = n_step_returns(_episodes([[1, 2, 3]], [[0, 0, 0]], trailing=False)[0], 2, 0.9)  # one env's (T,) batch
+    assert flat["next", "reward"].tolist() == pytest.approx([1 + 1.8, 2 + 2.7, 3])
+    for n, gamma in ((0, 0.9), (2.5, 0.9), (2, 0.0), (2, 1.5)):
+        with pytest.raises(ValueError, match="n must be|gamma must be"):
+            n_step_returns(data, n, gamma)
