@@ -50,12 +50,10 @@ def main(argv=None) -> None:
     from omnidrl.detect import DETECT_MAX_STEPS, Detector
     from omnidrl.evaluation import multi_person_metrics
     from omnidrl.geometry import box_iou
-    from omnidrl.pretrained import companion_refiner, resolve_checkpoint
-    from omnidrl.refine import Refiner
+    from omnidrl.pretrained import load_refiner, resolve_checkpoint
 
     checkpoint = resolve_checkpoint(args.checkpoint)
-    refiner = companion_refiner(checkpoint)  # recipes/detect.py's defaults: --refiner auto, the rings of starts, the slots
-    refiner = Refiner.load(refiner) if refiner is not None else None
+    refiner = load_refiner("auto", checkpoint)  # recipes/detect.py's defaults: --refiner auto, the rings of starts, the slots
     camera = synthetic_camera(640)
     iou_camera = camera.to("cpu", torch.float64)
     rows, raw = [], []

@@ -134,13 +134,12 @@ def detection_rate(scenes: Scenes, checkpoint, crop_grid: int, batch: int | None
     from omnidrl.evaluation import multi_person_metrics
     from omnidrl.geometry import box_iou
 
-    from omnidrl.pretrained import companion_refiner
-    from omnidrl.refine import Refiner
+    from omnidrl.pretrained import load_refiner
 
     batch = batch or DETECT_BATCH
-    refiner = companion_refiner(checkpoint)  # recipes/detect.py's --refiner auto
+    refiner = load_refiner("auto", checkpoint)  # recipes/detect.py's --refiner auto
     detector = Detector.from_checkpoint(checkpoint, scenes.camera, crop_grid=crop_grid, max_steps=DETECT_MAX_STEPS,
-                                        refiner=Refiner.load(refiner) if refiner is not None else None, crop_backend=crop_backend)
+                                        refiner=refiner, crop_backend=crop_backend)
     detector.detect(scenes.images[:1])  # warm-up
     net = detector.network
     q_forward = time_forward(net)

@@ -21,7 +21,8 @@ from typing import Any
 from .checkpoint import CheckpointError, load_checkpoint
 from .io import atomic_write
 
-__all__ = ["PRETRAINED", "DEFAULT_AGENT", "AGENTS_DIR", "pretrained_path", "resolve_checkpoint", "companion_refiner", "export_agent"]
+__all__ = ["PRETRAINED", "DEFAULT_AGENT", "AGENTS_DIR", "pretrained_path", "resolve_checkpoint", "companion_refiner", "load_refiner",
+           "export_agent"]
 
 AGENTS_DIR = Path(__file__).resolve().parent / "agents"
 
@@ -74,6 +75,26 @@ def companion_refiner(checkpoint: str | os.PathLike) -> Path | None:
         if "refiner" in entry and path == (AGENTS_DIR / entry["file"]).resolve():
             return pretrained_path(entry["refiner"])
     return None
+
+
+def load_refiner(choice: str | os.PathLike | None, checkpoint: str | os.PathLike | None = None, *, device="cpu",
+                 iterations: int | None = None):
+    """The :class:`~omnidrl.refine.Refiner` a ``--refiner`` value names: ``"auto"`` the shipped refiner going with
+    the agent ``checkpoint`` (a file or a shipped agent's name; :func:`companion_refiner`: None for a user's own
+    agent), ``"none"`` or None no refiner, else a refiner file or a shipped refiner's name
+    (:func:`resolve_checkpoint`). ``iterations``: the refiner's own setting unless given. A missing file is a
+    :class:`FileNotFoundError`, a bad one a ``ValueError`` naming it; so is ``"auto"`` without a checkpoint."""
+    from .refine import Refiner
+
+    if choice is None or str(choice) == "none":
+        return None
+    if str(choice) == "auto":
+        if checkpoint is None:
+            raise ValueError("'auto' is the refiner shipped with a shipped agent: it needs the agent's checkpoint")
+        path = companion_refiner(resolve_checkpoint(checkpoint))
+    else:
+        path = resolve_checkpoint(choice)
+    return None if path is None else Refiner.load(path, iterations=iterations, device=device)
 
 
 def export_agent(checkpoint: str | os.PathLike, out: str | os.PathLike, *, overwrite: bool = False,

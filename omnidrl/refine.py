@@ -268,6 +268,7 @@ class Refiner:
             raise ValueError(f"iterations must be >= 1, got {iterations}")
         self.net = net.eval()
         self.iterations = int(iterations)
+        self.path: Path | None = None  # the file it was loaded from (load)
 
     @torch.no_grad()
     def refine(self, env, box: Tensor, image_idx: Tensor, images: Tensor | None = None, chunk: int = 256) -> Tensor:
@@ -321,4 +322,6 @@ class Refiner:
         net = build_network(spec, str(path))
         net.load_state_dict(spec["state_dict"])
         stored = (state.get("config") or {}).get("refiner", {}).get("iterations", 1)
-        return cls(net.to(device), iterations=iterations or stored)
+        refiner = cls(net.to(device), iterations=iterations or stored)
+        refiner.path = Path(path)
+        return refiner

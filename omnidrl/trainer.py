@@ -322,7 +322,7 @@ class Trainer:
                 import ray  # noqa: F401
             except ImportError:
                 raise ValueError("--collector ray needs Ray: pip install 'omnidrl[distributed]'") from None
-        n = self.config.loss.n_steps
+        n = getattr(getattr(self.config, "loss", None), "n_steps", 1)
         if isinstance(n, bool) or int(n) != n or n < 1:
             raise ValueError(f"loss.n_steps must be an integer >= 1, got {n!r}")
         remote = self._remote = self.workers > 1 or self.collector == "ray"

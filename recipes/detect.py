@@ -35,11 +35,10 @@ from omnidrl.evaluation import multi_person_metrics
 from omnidrl.geometry import box_iou
 from omnidrl.logging import RerunLogger, detection_blueprint
 from omnidrl.ocam import load_camera
-from omnidrl.pretrained import DEFAULT_AGENT, PRETRAINED, companion_refiner, resolve_checkpoint
+from omnidrl.pretrained import DEFAULT_AGENT, PRETRAINED, load_refiner, resolve_checkpoint
 from omnidrl.rbox import load_rbox_annotations, score_against_rboxes
 from omnidrl.run import check_writable_folder
 from omnidrl.io import write_json
-from omnidrl.refine import Refiner
 
 
 def parse_args(argv) -> argparse.Namespace:
@@ -183,9 +182,7 @@ def main(argv=None) -> dict:
         if args.rbox_annotations:
             rboxes = {Path(a.file_name).name: a for a in load_rbox_annotations(args.rbox_annotations)}
         with user_errors("--refiner: "):
-            refiner_path = (companion_refiner(checkpoint) if args.refiner == "auto" else
-                            None if args.refiner == "none" else resolve_checkpoint(args.refiner))
-            refiner = Refiner.load(refiner_path, device=args.device) if refiner_path is not None else None
+            refiner = load_refiner(args.refiner, checkpoint, device=args.device)
         search_cameras = [c.scaled(args.scale) if args.scale != 1 else c for c in cameras]
         # one detector per camera (a dataset may have a calibration per image), all with the checkpoint's agent
         detectors = [Detector.from_checkpoint(checkpoint, c, device=args.device, rounds=args.rounds, max_steps=args.max_steps,
@@ -280,7 +277,7 @@ def main(argv=None) -> dict:
     elapsed = time.perf_counter() - start
     metrics = {"frames": done, "failed_frames": failed, "detections": people, "seconds": elapsed,
                "frames_per_s": done / elapsed if elapsed else 0.0, "net_evals_per_frame": sum(d.net_evals for d in detectors) / max(done, 1),
-               "checkpoint": str(checkpoint), "refiner": None if refiner_path is None else str(refiner_path),
+               "checkpoint": str(checkpoint), "refiner": None if refiner is None else str(refiner.path),
                "start_rings": list(detectors[0].env_options["start_rho"]), "input": args.input or f"{args.data}:{args.split}", "device": args.device,
                "batch": args.batch, "rounds": args.rounds, "max_steps": detectors[0].env_options.get("max_steps"),
                "merge_iou": args.merge_iou, "select_threshold": args.select_threshold, "continue_score": args.continue_score,

@@ -17,7 +17,7 @@ import torch
 
 from omnidrl.agent import Agent, checkpoint_config
 from omnidrl.checkpoint import load_checkpoint
-from omnidrl.pretrained import AGENTS_DIR, PRETRAINED, resolve_checkpoint
+from omnidrl.pretrained import AGENTS_DIR, PRETRAINED, load_refiner, resolve_checkpoint
 from omnidrl.cli import user_errors
 from omnidrl.config import get_preset, parse_overrides
 from omnidrl.data import get_dataset
@@ -26,7 +26,6 @@ from omnidrl.envs import GreedyIoUPolicy, first_images, make_env
 from omnidrl.evaluation import evaluate, format_paper_table
 from omnidrl.io import write_json
 from omnidrl.logging import RerunLogger
-from omnidrl.refine import Refiner
 
 
 def main(argv=None) -> dict:
@@ -51,7 +50,7 @@ def main(argv=None) -> dict:
                    help="change a field of the checkpoint's (or --preset's) preset for this evaluation, e.g. --set no_undo=true "
                         "or --set max_steps=200; repeatable")
     p.add_argument("--refiner", default=None, help="a box refiner (recipes/refine_boxes.py's refiner.pt, or the name of a "
-                   "shipped one) that corrects every detection's world box before it is scored")
+                   "shipped one; 'auto': the one shipped with a shipped agent) that corrects every detection's world box before it is scored")
     p.add_argument("--refine-iterations", type=int, default=None, help="refinements in a row (default: the refiner's own)")
     p.add_argument("--rerun-spawn", action="store_true")
     p.add_argument("--rerun-connect", default=None, metavar="URL")
@@ -61,7 +60,7 @@ def main(argv=None) -> dict:
     refiner = None
     if args.refiner:  # read first: a wrong file fails before the data is loaded
         with user_errors("--refiner: "):
-            refiner = Refiner.load(resolve_checkpoint(args.refiner), iterations=args.refine_iterations, device=args.device)
+            refiner = load_refiner(args.refiner, args.checkpoint, iterations=args.refine_iterations, device=args.device)
 
     state = None
     if args.checkpoint:

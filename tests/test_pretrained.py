@@ -172,6 +172,27 @@ def test_companion_refiners_are_shipped_refiners_and_only_for_shipped_agents(tra
     assert companion_refiner(trained) is None  # a user's own agent: no guess
 
 
+def test_load_refiner_reads_every_refiner_choice(trained, tmp_path):
+    """'auto': the shipped agent's own refiner (by the agent's file or name), none for a user's agent; 'none' and
+    None: none; a shipped refiner's name or file; a missing file and 'auto' without an agent are clear errors."""
+    from omnidrl.pretrained import load_refiner
+
+    for name, entry in PRETRAINED.items():
+        if "refiner" in entry:
+            for agent in (name, pretrained_path(name)):
+                refiner = load_refiner("auto", agent)
+                assert refiner is not None and refiner.iterations >= 1
+                mine = load_refiner(entry["refiner"], iterations=3)
+                assert mine.iterations == 3
+                assert torch.equal(next(refiner.net.parameters()), next(mine.net.parameters()))
+    assert load_refiner("auto", trained) is None
+    assert load_refiner("none", trained) is None and load_refiner(None) is None
+    with pytest.raises(FileNotFoundError, match="missing.pt"):
+        load_refiner(tmp_path / "missing.pt")
+    with pytest.raises(ValueError, match="needs the agent's checkpoint"):
+        load_refiner("auto")
+
+
 @pytest.mark.parametrize("name", REFINERS)
 def test_the_shipped_refiner_brings_boxes_closer_to_rendered_people(name):
     """Boxes drawn around the people of scenes it never saw (the renderer's truth): refined, they sit nearer."""
