@@ -681,3 +681,33 @@ def test_pixel_rectangles_of_the_image_domain_env_are_recorded(tmp_path, camera)
         assert c[0] == pytest.approx([x + PIXEL_OFFSET, y + PIXEL_OFFSET], abs=1e-4)
         assert h[0] == pytest.approx([w / 2, hh / 2], abs=1e-4)
     assert "/world/env_0/path" not in rows and "/world/env_0/agent" not in rows
+
+
+def _time_series(container) -> dict[str, rrb.TimeSeriesView]:
+    """The blueprint's time-series views by name."""
+    out = {}
+    for child in getattr(container, "contents", None) or []:
+        out.update(_time_series(child))
+    if isinstance(container, rrb.TimeSeriesView):
+        out[container.name] = container
+    return out
+
+
+def test_the_learning_rate_plot_is_ranged_by_the_first_rate(tmp_path):
+    """The default layout is sent again once, with the learning-rate plot from 0 to 1.5 times the first rate logged
+    (Rerun would draw a constant 2.5e-4 flat at 0 on a −1…1 axis); a layout of the user's own is left alone."""
+    with RerunLogger("run", tmp_path) as logger:
+        first = logger.blueprint
+        assert "ScalarAxis" not in _time_series(first.root_container)["learning rate"].properties
+        logger.log_update(0, dqn_loss=1.0)
+        assert logger.blueprint is first  # no rate yet
+        logger.log_update(1, dqn_loss=1.0, lr=torch.tensor(2.5e-4))
+        ranged = logger.blueprint
+        axis = _time_series(ranged.root_container)["learning rate"].properties["ScalarAxis"]
+        assert np.allclose(np.asarray(axis.range.as_arrow_array().to_pylist()), [[0.0, 3.75e-4]])
+        logger.log_update(2, dqn_loss=1.0, lr=1e-4)
+        assert logger.blueprint is ranged  # once
+    own = default_blueprint(0)
+    with RerunLogger("mine", tmp_path, blueprint=own) as logger:
+        logger.log_update(0, lr=2.5e-4)
+        assert logger.blueprint is own

@@ -332,11 +332,19 @@ def inflate_boxes(box: Tensor, margin: float) -> Tensor:
     return box + box.new_tensor([0.0, 0.0, -margin, 2 * margin, 2 * margin])
 
 
-def _plot_views(groups: Sequence[PlotGroup]) -> list[rrb.TimeSeriesView]:
-    return [
-        rrb.TimeSeriesView(origin=g.path, name=g.title, axis_y=None if g.y_range is None else rrb.ScalarAxis(range=g.y_range))
-        for g in groups
-    ]
+def _plot_views(groups: Sequence[PlotGroup], ranges: Mapping[str, tuple[float, float]] | None = None) -> list[rrb.TimeSeriesView]:
+    ranges = ranges or {}
+    views = []
+    for g in groups:
+        y_range = ranges.get(g.path, g.y_range)
+        views.append(rrb.TimeSeriesView(origin=g.path, name=g.title, axis_y=None if y_range is None else rrb.ScalarAxis(range=y_range)))
+    return views
+
+
+def learning_rate_range(lr: float) -> tuple[float, float]:
+    """The learning-rate plot's y range for a run starting at ``lr``: 0 to 1.5 ``lr``. (Left to itself the viewer
+    draws a constant 2.5e-4 as a flat line at 0 on an axis from −1 to 1.)"""
+    return (0.0, 1.5 * float(lr))
 
 
 def _room_view(room_radius: float) -> rrb.Spatial3DView:
@@ -349,12 +357,13 @@ def _room_view(room_radius: float) -> rrb.Spatial3DView:
     return rrb.Spatial3DView(origin="world", name="room (metres)", line_grid=rrb.LineGrid3D(visible=False), eye_controls=eye)
 
 
-def default_blueprint(env_index: int = 0, room_radius: float = ROOM_RADIUS) -> rrb.Blueprint:
+def default_blueprint(env_index: int = 0, room_radius: float = ROOM_RADIUS, lr: float | None = None) -> rrb.Blueprint:
     """The default layout for slot ``env_index``: the image with its outlines and the crop, the
     3D room (its eye framing ``room_radius`` metres around the camera), the agent's plots and
-    actions, then one plot per group of :data:`TRAIN_PLOTS` and :data:`EVAL_PLOTS`."""
+    actions, then one plot per group of :data:`TRAIN_PLOTS` and :data:`EVAL_PLOTS` (the learning
+    rate's from 0 to 1.5 ``lr`` when given, :func:`learning_rate_range`)."""
     env = f"env_{int(env_index)}"
-    train = _plot_views(TRAIN_PLOTS)
+    train = _plot_views(TRAIN_PLOTS, None if lr is None else {"train/optim": learning_rate_range(lr)})
     evaluation = _plot_views(EVAL_PLOTS)
     return rrb.Blueprint(
         rrb.Vertical(
@@ -608,6 +617,9 @@ class RerunLogger(Logger):
         first_env = self.env_indices[0] if self.env_indices else 0
         room = ROOM_RADIUS if self.floor_half_extent is None else self.floor_half_extent
         self.blueprint = default_blueprint(first_env, room) if blueprint is None else blueprint
+        # the default layout is sent again with the learning rate's plot ranged once the first rate is known
+        self._lr_ranged = blueprint is not None
+        self._layout = (first_env, room)
 
         self._t0 = time.monotonic()
         self._last_flush = self._t0
@@ -795,6 +807,12 @@ class RerunLogger(Logger):
             if value is not None:
                 path, legend = _series_path("train", key, TRAIN_SERIES)
                 self._log_series(path, legend, value, step, f"train/{key}")
+        if lr is not None and not self._lr_ranged:
+            rate = float(lr)
+            if math.isfinite(rate) and rate > 0:
+                self.blueprint = default_blueprint(*self._layout, lr=rate)
+                self.experiment.send_blueprint(self.blueprint, make_active=True, make_default=True)
+                self._lr_ranged = True
 
     def log_eval(self, metrics: Mapping[str, Any], step: int | None = None) -> None:
         """Log every evaluation metric as ``eval/<group>/<name>``.
