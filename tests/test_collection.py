@@ -67,6 +67,19 @@ def test_the_oracle_as_a_policy_module_is_refused_with_several_workers():
         Trainer(None, policy, None, None, None, None, None, None, {}, workers=2)
 
 
+@pytest.mark.parametrize("n", [0, 2.5, True])
+def test_the_trainer_refuses_a_bad_n_steps(n):
+    import dataclasses
+
+    from omnidrl.config import get_preset
+    from omnidrl.trainer import Trainer
+
+    quick = get_preset("quick")
+    config = dataclasses.replace(quick, loss=dataclasses.replace(quick.loss, n_steps=n))
+    with pytest.raises(ValueError, match="loss.n_steps must be an integer >= 1"):
+        Trainer(None, None, None, None, None, config, None, None, {})
+
+
 def test_oracle_labels_need_a_box_search_env():
     with pytest.raises(TypeError, match="BoxSearchEnv"):
         OracleLabels().oracle  # noqa: B018 - not attached to any environment
