@@ -52,27 +52,27 @@ def n_step_returns(data: TensorDictBase, n: int, gamma: float) -> TensorDictBase
     if not 0 < gamma <= 1:
         raise ValueError(f"gamma must be in (0, 1], got {gamma!r}")
     lead = data if data.ndim >= 2 else data.unsqueeze(0)
-    t_len = lead.shape[-1]
+    dims, t_len = lead.ndim, lead.shape[-1]
+
+    def at(x: torch.Tensor, step: torch.Tensor) -> torch.Tensor:  # x's entries of time step ``step`` (batch shape), trailing dims kept
+        return x.gather(dims - 1, step.reshape(*step.shape, *([1] * (x.ndim - dims))).expand_as(x))
+
     nxt = lead.get("next")
-    done = nxt.get("done").reshape(*lead.shape)
+    done = nxt.get("done").reshape(lead.shape)
     reward = nxt.get("reward")
-    t = torch.arange(t_len, device=done.device)
+    t = torch.arange(t_len, device=done.device).expand(lead.shape)
     # m: steps until (and including) the first done step, at most n, within the batch
-    steps = torch.ones(*lead.shape, dtype=torch.long, device=done.device)
+    steps = torch.ones(lead.shape, dtype=torch.long, device=done.device)
     open_ = ~done  # whether the transition's lookahead may still go on
     summed = reward.clone()
     for k in range(1, int(n)):
+        can = open_ & (t + k < t_len)
         later = (t + k).clamp_max(t_len - 1)
-        can = open_ & (t + k < t_len)[(None,) * (lead.ndim - 1)]
-        r_k = reward.gather(lead.ndim - 1, later.expand(*lead.shape).reshape(*lead.shape, *([1] * (reward.ndim - lead.ndim)))
-                            .expand_as(reward))
-        summed = torch.where(can.reshape(*can.shape, *([1] * (reward.ndim - lead.ndim))), summed + gamma ** k * r_k, summed)
+        summed = torch.where(can.reshape(*can.shape, *([1] * (reward.ndim - dims))), summed + gamma ** k * at(reward, later), summed)
         steps = torch.where(can, steps + 1, steps)
-        open_ = can & ~done.gather(lead.ndim - 1, later.expand(*lead.shape))
-    index = t.expand(*lead.shape) + steps - 1  # the step whose next entries the transition takes
+        open_ = can & ~at(done, later)
     out = lead.clone(False)
-    shifted = nxt.exclude("reward").apply(lambda x: x.gather(lead.ndim - 1, index.reshape(*index.shape, *([1] * (x.ndim - lead.ndim)))
-                                                              .expand_as(x)))
+    shifted = nxt.exclude("reward").apply(lambda x: at(x, t + steps - 1))  # the step whose next entries it takes
     out.set("next", shifted.set("reward", summed))
     out.set("steps_to_next_obs", steps.reshape(*lead.shape, 1))
     return out if data.ndim >= 2 else out.squeeze(0)

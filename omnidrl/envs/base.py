@@ -412,11 +412,6 @@ class BoxSearchEnv(EnvBase):
             mask[rows, inv[rows]] = False
         return mask
 
-    def _forbidden(self, action: Tensor) -> Tensor:
-        """(N,) bool: whether each slot's ``action`` reverses its last move."""
-        inv = self._reverse_of_last()
-        return (inv >= 0) & (action == inv)
-
     # ------------------------------------------------------------------ per-slot views
     @property
     def gt_boxes(self) -> Tensor:
@@ -613,23 +608,30 @@ class BoxSearchEnv(EnvBase):
         ``(triggered, truncated)`` (n,) bool. Not with ``continue_after_trigger``, whose trigger restarts the run."""
         if self.continue_after_trigger:
             raise ValueError("advance runs one search a slot: not with continue_after_trigger")
+        trigger = self._move(rows, action)
+        truncated = (self.step_count[rows, 0] >= self.max_steps) & ~trigger
+        return trigger, truncated
+
+    def _move(self, rows: Tensor, action: Tensor) -> Tensor:
+        """Apply ``action`` (n,) to the boxes of slots ``rows`` (n,) (refused and, with the no-undo rule, forbidden
+        moves keep the box; the trigger too), count the step and record it in the history; the trigger mask (n,).
+        What every step does, :meth:`_step`'s and :meth:`advance`'s."""
         box = self.box[rows]
         trigger = action == TRIGGER
-        new_box = self.apply_action(box, action, rows)
+        new_box = self.apply_action(box, action, rows)  # a trigger leaves the box as it is
         if self.no_undo:
             inv = self._reverse_of_last(rows)
             forbidden = (inv >= 0) & (action == inv)
             new_box = torch.where(forbidden[:, None], box, new_box)
             applied = (new_box != box).any(-1) & ~trigger
             self.last_move[rows] = torch.where(applied, action, self.last_move[rows])
-        self.box[rows] = torch.where(trigger[:, None], box, new_box)
+        self.box[rows] = new_box
         self.step_count[rows] += 1
         if self.history_length:
             history = torch.roll(self.history[rows], 1, dims=1)
             history[:, 0] = torch.nn.functional.one_hot(action, NUM_ACTIONS).to(history.dtype)
             self.history[rows] = history
-        truncated = (self.step_count[rows, 0] >= self.max_steps) & ~trigger
-        return trigger, truncated
+        return trigger
 
     def search(self, values: Callable[[dict[str, Tensor]], Tensor], pairs: Tensor) -> dict[str, Tensor]:
         """Run a greedy policy from each (image, start) pair (R, 2) until it triggers or the run is truncated, as
@@ -667,12 +669,13 @@ class BoxSearchEnv(EnvBase):
             out["box"][finished] = self.box[ended].cpu().to(out["box"].dtype)
             out["confidence"][finished] = q[:, TRIGGER].float().cpu()[done]
             more = min(int(done.sum()), r - next_run)  # runs still to start: in the first slots that ended
+            reused = done.nonzero().flatten()[:more]
             if more:
                 self._load_slots(ended[:more])
-                run[done.nonzero().flatten()[:more]] = torch.arange(next_run, next_run + more)
+                run[reused] = torch.arange(next_run, next_run + more)
                 next_run += more
             keep = ~done
-            keep[done.nonzero().flatten()[:more]] = True
+            keep[reused] = True
             rows, run = rows[keep.to(rows.device)], run[keep]
         return out
 
@@ -702,24 +705,13 @@ class BoxSearchEnv(EnvBase):
         action = action.reshape(self.num_envs).to(self.device)
         slots = torch.arange(self.num_envs, device=self.device)
         old_iou = self._current_iou
-        trigger = action == TRIGGER
-        new_box = self.apply_action(self.box, action, slots)
-        if self.no_undo:
-            forbidden = self._forbidden(action)
-            new_box = torch.where(forbidden[:, None], self.box, new_box)
-            applied = (new_box != self.box).any(-1) & ~trigger
-            self.last_move = torch.where(applied, action, self.last_move)
-        new_target = self._target(new_box, slots)
+        trigger = self._move(slots, action)
+        new_target = self._target(self.box, slots)
         new_iou = new_target[0]
         move_reward = torch.sign(new_iou - old_iou)
         hit = old_iou >= self.reward_iou
         trigger_reward = torch.where(hit, self.trigger_reward, -self.trigger_reward)
         reward = torch.where(trigger, trigger_reward, move_reward)
-        self.box = torch.where(trigger[:, None], self.box, new_box)
-        self.step_count += 1
-        if self.history_length:
-            self.history = torch.roll(self.history, 1, dims=1)
-            self.history[:, 0] = torch.nn.functional.one_hot(action, NUM_ACTIONS).to(self.history.dtype)
         terminated = trigger.clone()
         if self.continue_after_trigger:
             # every trigger restarts the search; a correct one also marks its person found
