@@ -30,11 +30,13 @@ from typing import Sequence
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from .evaluation import average_precision, matched_ious
 
 __all__ = ["RBoxError", "RBoxImage", "load_rbox_annotations", "rbox_corners", "enclosing_rbox", "polygon_area",
-           "clip_to_convex", "region_iou", "score_against_rboxes"]
+           "clip_to_convex", "region_iou", "score_against_rboxes", "fit_world_box",
+           "import_rbox_dataset"]
 
 
 class RBoxError(ValueError):
@@ -196,3 +198,137 @@ def score_against_rboxes(detections: Sequence[tuple[Sequence[np.ndarray], Sequen
             "true_positives": float(n_tp), "precision": n_tp / n_det if n_det else math.nan,
             "recall": n_tp / people if people else math.nan, "ap50": average_precision(scores, tp, people),
             "matched_iou": float(np.mean(matched)) if matched else math.nan}
+
+
+def _nelder_mead(f, x0: np.ndarray, step: np.ndarray, iterations: int, tol: float = 1e-6) -> tuple[np.ndarray, float]:
+    """The minimum of ``f`` found by the Nelder–Mead simplex (the standard coefficients 1, 2, ½, ½)."""
+    n = len(x0)
+    simplex = [np.asarray(x0, dtype=np.float64)] + [x0 + np.eye(n)[i] * step[i] for i in range(n)]
+    values = [f(x) for x in simplex]
+    for _ in range(iterations):
+        order = np.argsort(values)
+        simplex, values = [simplex[i] for i in order], [values[i] for i in order]
+        if values[-1] - values[0] < tol:
+            break
+        centroid = np.mean(simplex[:-1], axis=0)
+        reflected = centroid + (centroid - simplex[-1])
+        fr = f(reflected)
+        if fr < values[0]:
+            expanded = centroid + 2.0 * (centroid - simplex[-1])
+            fe = f(expanded)
+            simplex[-1], values[-1] = (expanded, fe) if fe < fr else (reflected, fr)
+        elif fr < values[-2]:
+            simplex[-1], values[-1] = reflected, fr
+        else:
+            contracted = centroid + 0.5 * (simplex[-1] - centroid)
+            fc = f(contracted)
+            if fc < values[-1]:
+                simplex[-1], values[-1] = contracted, fc
+            else:
+                simplex = [simplex[0]] + [simplex[0] + 0.5 * (x - simplex[0]) for x in simplex[1:]]
+                values = [values[0]] + [f(x) for x in simplex[1:]]
+    best = int(np.argmin(values))
+    return simplex[best], float(values[best])
+
+
+def fit_world_box(camera, rbox: Sequence[float], *, z: float = 0.0, heights: Sequence[float] = (0.9, 1.3, 1.7),
+                  iterations: int = 150) -> tuple[np.ndarray, float]:
+    """The world box ``(ρ, β, z, w, h)`` whose image outline best overlaps a rotated rectangle.
+
+    The box stands on the plane at height ``z`` (the floor) and its ρ, β, w and h are found by
+    the Nelder–Mead simplex maximising :func:`region_iou` of its outline
+    (:func:`omnidrl.geometry.box_outline` through ``camera``) with ``rbox`` (``[cx, cy, w, h,
+    angle]`` in ``camera``'s pixels), from a start below the rectangle's centre (the floor point
+    its centre's ray meets) for each of ``heights``. Returns the box (5,) and its IoU: the
+    world box a person annotated only in the image is given, e.g. to score an agent's search
+    of real frames with the paper's protocol (the IoU says how well such a box can match the
+    annotation at all).
+    """
+    from .geometry import box_corners, box_outline
+
+    rect = rbox_corners(rbox)
+    if not math.isfinite(z):
+        raise ValueError(f"z must be finite, got {z!r}")
+    dtype = camera.dtype
+    centre = torch.tensor([[float(rbox[0]), float(rbox[1])]], dtype=dtype)
+    ray = camera.rays_to_world(camera.unproject(centre))[0].double()
+    origin = camera.camera_to_world(torch.zeros(1, 3, dtype=dtype))[0].double()
+    if abs(float(ray[2])) < 1e-9 or (z - float(origin[2])) / float(ray[2]) <= 0:
+        raise ValueError(f"the ray through the rectangle's centre {tuple(rbox[:2])} never meets the plane z = {z}")
+    foot = origin + ray * (z - float(origin[2])) / float(ray[2])
+    rho0, beta0 = max(math.hypot(float(foot[0]), float(foot[1])), 0.05), math.atan2(float(foot[1]), float(foot[0]))
+
+    def box(x: np.ndarray) -> Tensor:
+        return torch.tensor([[math.exp(x[0]), x[1], z, math.exp(x[2]), math.exp(x[3])]], dtype=dtype)
+
+    def cost(x: np.ndarray) -> float:
+        if not np.all(np.isfinite(x)) or np.any(np.abs(x[[0, 2, 3]]) > 4.0):
+            return 1.0
+        b = box(x)
+        if not bool(camera.visible_world(box_corners(b)).all()):
+            return 1.0
+        return -region_iou(box_outline(camera, b)[0].double().numpy(), rect)
+
+    best_x, best = None, math.inf
+    for h in heights:
+        x0 = np.array([math.log(rho0 * 0.85), beta0, math.log(0.6), math.log(float(h))])
+        x, value = _nelder_mead(cost, x0, np.array([0.15, 0.05, 0.3, 0.2]), iterations)
+        if value < best:
+            best_x, best = x, value
+    return box(best_x)[0].double().numpy(), -best
+
+
+def import_rbox_dataset(out_dir: str | os.PathLike, images_dir: str | os.PathLike, annotations: str | os.PathLike, camera, *,
+                        scale: float = 1.0, split: str = "test", min_iou: float = 0.0, name: str | None = None,
+                        overwrite: bool = False, progress: bool = True):
+    """An OmniDRL dataset (format version 1) of rotated-box annotated frames, each person given
+    the world box :func:`fit_world_box` fits to their rectangle.
+
+    ``camera`` is the frames' calibration at their full size; frames and calibration are resized
+    by ``scale`` (OpenCV's area interpolation; the calibration by its ``scaled``, the rectangles
+    alike). Every image goes to ``split``; a person is tagged ``rbox-iou:<IoU>`` (how well the
+    world box can match the annotation) and left out if that IoU is below ``min_iou``. The
+    returned dataset's ``meta`` records the sources, the scale and the fits' mean IoU; with
+    :func:`omnidrl.data.dataset.load_dataset` or a recipe's ``--data FOLDER``, an agent's search of
+    real frames is scored by the paper's protocol. Raises :class:`FileNotFoundError` for a missing
+    frame and :class:`RBoxError` for a frame of another size than its annotation says.
+    """
+    import cv2
+    from tqdm.auto import tqdm
+
+    from .data.dataset import ImageRecord, PersonRecord, write_dataset
+    from .io import decode_image
+
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not 0 < scale <= 4:
+        raise ValueError(f"scale must be a number in (0, 4], got {scale!r}")
+    if split not in ("train", "val", "test"):
+        raise ValueError(f"split must be 'train', 'val' or 'test', got {split!r}")
+    frames = load_rbox_annotations(annotations)
+    root = Path(images_dir)
+    search = camera.scaled(scale) if scale != 1 else camera
+    sx, sy = search.width / camera.width, search.height / camera.height
+    records, pictures, fits = [], [], []
+    for frame in tqdm(frames, desc="fitting world boxes", unit="frame", disable=not progress):
+        path = root / frame.file_name
+        if not path.is_file():
+            raise FileNotFoundError(f"{annotations}: image {frame.file_name!r} not found in {root}")
+        image = decode_image(path.read_bytes(), str(path))
+        if tuple(image.shape[1:]) != (frame.height, frame.width) or (frame.width, frame.height) != (camera.width, camera.height):
+            raise RBoxError(f"{path}: {image.shape[2]}x{image.shape[1]} pixels, its annotation says {frame.width}x{frame.height} "
+                            f"and the calibration {camera.width}x{camera.height}")
+        if (search.width, search.height) != (camera.width, camera.height):
+            small = cv2.resize(image.permute(1, 2, 0).numpy(), (search.width, search.height), interpolation=cv2.INTER_AREA)
+            image = torch.from_numpy(small).permute(2, 0, 1).contiguous()
+        people = []
+        for rb in frame.rboxes:
+            cx, cy, w, h, angle = (float(v) for v in rb)
+            scaled_rb = [sx * (cx + 0.5) - 0.5, sy * (cy + 0.5) - 0.5, w * sx, h * sy, angle]
+            box, iou = fit_world_box(search, scaled_rb)
+            fits.append(iou)
+            if iou >= min_iou:
+                people.append(PersonRecord(box=tuple(float(v) for v in box), tags=(f"rbox-iou:{iou:.3f}",)))
+        records.append(ImageRecord(file=Path(frame.file_name).stem + ".png", split=split, people=people))
+        pictures.append(image)
+    meta = {"rbox_import": {"images": str(root), "annotations": str(annotations), "scale": float(scale), "min_iou": float(min_iou),
+                            "people": len(fits), "mean_fit_iou": float(np.mean(fits)) if fits else None}}
+    return write_dataset(out_dir, search, records, pictures, progress=progress, name=name, meta=meta, overwrite=overwrite)

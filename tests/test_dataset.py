@@ -435,6 +435,16 @@ def test_randomised_builtins():
         render.RenderConfig.randomised(image_size=512, num_people=ceiling.num_people, **{**fields[name], **dict(ceiling.render)})
 
 
+def test_everyday_ceiling_builtin_differs_from_synth_ceiling_only_in_its_look_and_seed():
+    ceiling, everyday = ds.BUILTIN_DATASETS["synth-ceiling"], ds.BUILTIN_DATASETS["synth-ceiling-everyday"]
+    assert everyday.camera_params == ceiling.camera_params and everyday.camera_pool == ceiling.camera_pool
+    assert (everyday.num_images, everyday.image_size, everyday.num_people) == (ceiling.num_images, ceiling.image_size, ceiling.num_people)
+    assert everyday.seed != ceiling.seed
+    assert dict(everyday.render) == {**dict(ceiling.render), "clothing_palette": "everyday", "texture_fraction": 0.2}
+    kwargs = ds._builtin_kwargs(everyday)
+    render.RenderConfig.randomised(image_size=512, **{k: v for k, v in kwargs.items() if k in dict(everyday.render)})
+
+
 def test_fisheye_builtin_is_generated_and_cached(tmp_path, monkeypatch, one_thread):
     spec = DatasetSpec(num_images=2, image_size=96, num_people=(1, 3), seed=7, test_fraction=0.5, camera="fisheye",
                        camera_params=(("fov", (185.0, 195.0)), ("height", 2.4)), randomise=True, render=(("sitting_fraction", 0.5),))

@@ -113,3 +113,133 @@ def test_unreadable_rbox_files(tmp_path):
         load_rbox_annotations(write(tmp_path, "{'images': ["))
     with pytest.raises(RBoxError, match="nested too deeply"):
         load_rbox_annotations(write(tmp_path, "[" * 100_000 + "]" * 100_000))
+
+
+# ------------------------------------------------------------------ world boxes fitted to rotated boxes
+def _fisheye(size=256, height=2.6):
+    from omnidrl.lenses import image_circle_camera
+
+    return image_circle_camera(((size - 1) / 2, (size - 1) / 2), size / 2 - 2, 180.0, "equidistant", size, height)
+
+
+@pytest.mark.parametrize("box", [(1.6, 0.4, 0.0, 0.6, 1.7), (2.8, -2.2, 0.0, 0.8, 1.25), (0.9, 3.0, 0.0, 0.5, 1.1)])
+def test_fit_world_box_recovers_a_projected_box(box):
+    import torch
+
+    from omnidrl.geometry import box_outline
+    from omnidrl.rbox import fit_world_box
+
+    cam = _fisheye()
+    truth = torch.tensor([box], dtype=torch.float64)
+    outline = box_outline(cam, truth)[0].numpy()
+    rbox = enclosing_rbox(outline)
+    truth_iou = region_iou(outline, rbox_corners(rbox))  # the true box is one candidate: the fit must do as well
+    fitted, iou = fit_world_box(cam, rbox)
+    assert fitted.shape == (5,) and fitted[2] == 0.0
+    assert iou == pytest.approx(region_iou(box_outline(cam, torch.from_numpy(fitted[None]))[0].numpy(), rbox_corners(rbox)), abs=1e-9)
+    assert iou >= truth_iou - 0.02
+    assert abs(math.remainder(fitted[1] - box[1], 2 * math.pi)) < 0.05  # the azimuth is the rectangle's
+    assert abs(fitted[0] - box[0]) < 0.35 * box[0]
+
+
+def test_fit_world_box_refuses_a_rectangle_off_the_floor():
+    from omnidrl.rbox import fit_world_box
+
+    cam = _fisheye()
+    with pytest.raises(ValueError, match="never meets the plane"):
+        fit_world_box(cam, [127.5, 127.5, 10, 10, 0], z=5.0)  # the plane above the camera
+
+
+def _rbox_frames(tmp_path, cam, boxes_per_image, size):
+    import cv2
+    import torch
+
+    from omnidrl.geometry import box_outline
+
+    (tmp_path / "frames").mkdir()
+    images, annotations = [], []
+    rng = np.random.default_rng(0)
+    for i, boxes in enumerate(boxes_per_image):
+        name = f"f{i}.jpg"
+        cv2.imwrite(str(tmp_path / "frames" / name), rng.integers(0, 255, (size, size, 3), dtype=np.uint8))
+        images.append({"id": i, "file_name": name, "width": size, "height": size})
+        for b in boxes:
+            rb = enclosing_rbox(box_outline(cam, torch.tensor([b], dtype=torch.float64))[0].numpy())
+            annotations.append({"image_id": i, "bbox": rb, "category_id": 1})
+    return write(tmp_path, {"images": images, "annotations": annotations})
+
+
+def test_import_rbox_dataset_writes_world_boxes_of_scaled_frames(tmp_path):
+    import torch
+
+    from omnidrl.data.dataset import load_dataset
+    from omnidrl.geometry import box_outline
+    from omnidrl.rbox import import_rbox_dataset
+
+    cam = _fisheye(256)
+    people = [[(1.6, 0.4, 0.0, 0.6, 1.7), (2.5, -2.0, 0.0, 0.7, 1.2)], [(1.2, 2.5, 0.0, 0.6, 1.6)]]
+    ann = _rbox_frames(tmp_path, cam, people, 256)
+    ds = import_rbox_dataset(tmp_path / "ds", tmp_path / "frames", ann, cam, scale=0.5, progress=False)
+    again = load_dataset(tmp_path / "ds")
+    assert [len(r.people) for r in again.records] == [2, 1] and {r.split for r in again.records} == {"test"}
+    small = again.cameras[0]
+    assert (small.width, small.height) == (128, 128)
+    assert ds.meta["rbox_import"]["people"] == 3
+    for rec, boxes in zip(again.records, people):
+        for person, truth in zip(rec.people, boxes):
+            iou = float(person.tags[0].split(":")[1])
+            assert iou > 0.6
+            # the stored box, through the stored (halved) camera, overlaps the halved rectangle as tagged
+            full = enclosing_rbox(box_outline(cam, torch.tensor([truth], dtype=torch.float64))[0].numpy())
+            half = [(full[0] + 0.5) / 2 - 0.5, (full[1] + 0.5) / 2 - 0.5, full[2] / 2, full[3] / 2, full[4]]
+            got = region_iou(box_outline(small, torch.tensor([person.box], dtype=torch.float64))[0].numpy(), rbox_corners(half))
+            assert got == pytest.approx(iou, abs=2e-3)
+            assert abs(math.remainder(person.box[1] - truth[1], 2 * math.pi)) < 0.06
+    with pytest.raises(FileExistsError):
+        import_rbox_dataset(tmp_path / "ds", tmp_path / "frames", ann, cam, scale=0.5, progress=False)
+    kept = import_rbox_dataset(tmp_path / "ds", tmp_path / "frames", ann, cam, scale=0.5, min_iou=0.999, overwrite=True,
+                               progress=False)
+    assert sum(len(r.people) for r in kept.records) == 0  # nobody fits that well
+
+
+def test_import_rbox_dataset_refuses_bad_frames(tmp_path):
+    from omnidrl.rbox import import_rbox_dataset
+
+    cam = _fisheye(256)
+    ann = _rbox_frames(tmp_path, cam, [[(1.6, 0.4, 0.0, 0.6, 1.7)]], 256)
+    with pytest.raises(FileNotFoundError, match="f0.jpg"):
+        import_rbox_dataset(tmp_path / "ds", tmp_path / "elsewhere", ann, cam, progress=False)
+    with pytest.raises(RBoxError, match="the calibration 128x128"):
+        import_rbox_dataset(tmp_path / "ds", tmp_path / "frames", ann, cam.scaled(0.5), progress=False)
+    for bad in (0, -1, float("nan"), 5, True):
+        with pytest.raises(ValueError, match="scale"):
+            import_rbox_dataset(tmp_path / "ds", tmp_path / "frames", ann, cam, scale=bad, progress=False)
+    with pytest.raises(ValueError, match="split"):
+        import_rbox_dataset(tmp_path / "ds", tmp_path / "frames", ann, cam, split="all", progress=False)
+    assert not (tmp_path / "ds" / "annotations.json").exists()
+
+
+def test_import_rboxes_recipe(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from omnidrl.data.dataset import load_dataset
+
+    cam = _fisheye(256)
+    ann = _rbox_frames(tmp_path, cam, [[(1.6, 0.4, 0.0, 0.6, 1.7)], [(2.0, -1.0, 0.0, 0.6, 1.3)]], 256)
+    recipe = Path(__file__).resolve().parents[1] / "recipes" / "import_rboxes.py"
+    circle = (tmp_path / "circle.json")
+    circle.write_text(json.dumps({"default": {"cx": 127.5, "cy": 127.5, "r": 126.0}}))  # the camera _fisheye models
+    args = [sys.executable, str(recipe), "--images", str(tmp_path / "frames"), "--annotations", str(ann), "--circle-json",
+            str(circle), "--size", "128", "--out", str(tmp_path / "ds"), "--no-progress"]
+    done = subprocess.run(args, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert "2 frames, 2 people" in done.stdout
+    ds = load_dataset(tmp_path / "ds")
+    assert ds.cameras[0].width == 128 and all(float(r.people[0].tags[0].split(":")[1]) > 0.6 for r in ds.records)
+    again = subprocess.run(args, capture_output=True, text=True, timeout=600)  # a dataset there: refused, not replaced
+    assert again.returncode != 0 and "error:" in again.stderr and "Traceback" not in again.stderr
+    circle.write_text("{")
+    bad = subprocess.run(args[:-2] + [str(tmp_path / "ds2"), "--no-progress"], capture_output=True, text=True, timeout=600)
+    assert bad.returncode != 0 and "circle.json" in bad.stderr and "Traceback" not in bad.stderr

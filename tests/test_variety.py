@@ -111,6 +111,26 @@ def test_options_that_are_off_leave_the_base_scene_alone(camera, plain):
     assert [p.shirt for p in styled.people] != [p.shirt for p in scene.people]
 
 
+def test_everyday_clothes_are_greyer_and_plainer_than_any(camera, plain):
+    """The everyday palette: shirts of lower saturation (HSV, computed here from the sRGB colours) and more plain
+    cloth than the "any" palette, over the same scenes' people; the places and the rest stay."""
+    import colorsys
+
+    base, _ = plain
+    stats = {}
+    for palette in ("any", "everyday"):
+        cfg = dataclasses.replace(base, clothing_variety=True, clothing_palette=palette, num_people=(4, 4))
+        people = [p for seed in range(30) for p in SceneRenderer(camera, cfg).sample_scene(seed).people]
+        sat = [colorsys.rgb_to_hsv(*p.shirt.color)[1] for p in people]
+        stats[palette] = (np.mean(sat), np.mean([s < 0.1 for s in sat]), np.mean([p.shirt.pattern == "solid" for p in people]),
+                          [p.foot for p in people])
+    (sat_any, grey_any, solid_any, feet_any), (sat_day, grey_day, solid_day, feet_day) = stats["any"], stats["everyday"]
+    assert feet_day == feet_any
+    assert sat_day < sat_any - 0.1 and grey_day > grey_any + 0.15 and solid_day > solid_any + 0.1
+    with pytest.raises(ValueError, match="clothing_palette"):
+        RenderConfig(clothing_palette="loud")
+
+
 def test_randomised_turns_everything_on_and_takes_overrides():
     config = RenderConfig.randomised(image_size=SIZE, num_people=(2, 5), sitting_fraction=0.5)
     assert config.sitting_fraction == 0.5 and config.num_people == (2, 5) and config.clothing_variety and config.light_variety

@@ -94,6 +94,9 @@ JSON must match for a cache to be used:
   version-2 dataset); randomised scenes with 1–8 people 0.5–4.5 m from the axis, a third
   of them seated at tables, mostly meeting rooms and canteens; 1500 images of 512 × 512,
   80/20.
+* ``synth-ceiling-everyday``: ``synth-ceiling``'s cameras and scenes with an everyday look
+  (clothes mostly grey, black, white and muted colours, mostly plain; a fifth of the room's
+  surfaces repainted instead of half), another seed.
 """
 
 from __future__ import annotations
@@ -1194,6 +1197,12 @@ class DatasetSpec:
     camera_pool: int = 0
 
 
+# the ceiling built-ins' pool of cameras and their scenes
+_CEILING_CAMERAS = (("lens", ("equidistant", "equisolid", "stereographic")), ("fov", (180.0, 200.0)), ("height", (2.2, 3.5)),
+                    ("radius", (0.95, 1.0)), ("shift", (-0.01, 0.01)))
+_CEILING_SCENES = (("person_rho", (0.5, 4.5)), ("sitting_fraction", 0.35), ("bending_fraction", 0.1),
+                   ("room_styles", ("meeting", "meeting", "canteen", "office", "lab")))
+
 BUILTIN_DATASETS: dict[str, DatasetSpec] = {
     "synth-921": DatasetSpec(
         num_images=921,
@@ -1232,12 +1241,10 @@ BUILTIN_DATASETS: dict[str, DatasetSpec] = {
         seed=2021,
         test_fraction=0.2,
         camera="fisheye",
-        camera_params=(("lens", ("equidistant", "equisolid", "stereographic")), ("fov", (180.0, 200.0)), ("height", (2.2, 3.5)),
-                       ("radius", (0.95, 1.0)), ("shift", (-0.01, 0.01))),
+        camera_params=_CEILING_CAMERAS,
         camera_pool=8,
         randomise=True,
-        render=(("person_rho", (0.5, 4.5)), ("sitting_fraction", 0.35), ("bending_fraction", 0.1),
-                ("room_styles", ("meeting", "meeting", "canteen", "office", "lab"))),
+        render=_CEILING_SCENES,
         description=(
             "Fisheyes on the ceiling looking straight down: a pool of 8 cameras drawn with the seed from lens laws "
             "(equidistant, equisolid, stereographic), fields of view 180-200 degrees, circle radius 0.95-1 of half "
@@ -1248,6 +1255,16 @@ BUILTIN_DATASETS: dict[str, DatasetSpec] = {
         ),
     ),
 }
+BUILTIN_DATASETS["synth-ceiling-everyday"] = dataclasses.replace(
+    BUILTIN_DATASETS["synth-ceiling"],
+    seed=2022,
+    render=_CEILING_SCENES + (("clothing_palette", "everyday"), ("texture_fraction", 0.2)),
+    description=(
+        "synth-ceiling's cameras and scenes with an everyday look: clothes mostly grey, black, white and of muted "
+        "colours, mostly plain cloth (clothing_palette='everyday'), and a fifth of the surfaces repainted, not half; "
+        "another seed; 1500 images, 80/20 train/test split."
+    ),
+)
 
 
 def default_cache_dir() -> Path:

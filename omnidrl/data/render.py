@@ -119,6 +119,7 @@ from ..camera import CameraModel, UnifiedCamera, look_down_pose
 __all__ = [
     "ROOM_STYLES",
     "ALL_ROOM_STYLES",
+    "CLOTHING_PALETTES",
     "POSES",
     "CARRIED",
     "PATTERNS",
@@ -143,6 +144,7 @@ __all__ = [
 
 ROOM_STYLES = ("lab", "office", "corridor")  # the styles drawn by default (RenderConfig.room_styles)
 ALL_ROOM_STYLES = ROOM_STYLES + ("meeting", "canteen")
+CLOTHING_PALETTES = ("any", "everyday")  # RenderConfig.clothing_palette
 POSES = ("standing", "walking", "sitting", "bending")
 CARRIED = ("shoulder_bag", "handbag", "box", "laptop")
 # new entries go at the end: a pattern's and a kind's index take part in the rendering order
@@ -254,6 +256,9 @@ class RenderConfig:
         clothing_variety: clothes of any colour and texture (stripes of any angle and
             width, checks, plaid, noise, blobs, printed marks), skirts, caps, and skin and
             hair tones from continuous, wide ranges.
+        clothing_palette: with ``clothing_variety``, the clothes' colours and patterns:
+            ``"any"`` (any hue and saturation, any pattern) or ``"everyday"`` (mostly greys,
+            blacks, whites and muted hues, a vivid colour now and then, mostly plain cloth).
         carry_fraction: probability that an upright person carries a backpack, a
             shoulder bag, a handbag, a box or a laptop (:data:`CARRIED`; part of the person).
         occluder_fraction: probability that a low piece of furniture stands between an
@@ -307,6 +312,7 @@ class RenderConfig:
     group_fraction: float = 0.0
     body_variety: float = 0.0
     clothing_variety: bool = False
+    clothing_palette: str = "any"
     carry_fraction: float = 0.0
     occluder_fraction: float = 0.0
     # room variety
@@ -357,6 +363,8 @@ class RenderConfig:
             raise ValueError(
                 f"RenderConfig.sitting_fraction + bending_fraction must be at most 1, got {self.sitting_fraction + self.bending_fraction}"
             )
+        if self.clothing_palette not in CLOTHING_PALETTES:
+            raise ValueError(f"RenderConfig.clothing_palette must be one of {CLOTHING_PALETTES}, got {self.clothing_palette!r}")
         for name in ("clothing_variety", "light_variety"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"RenderConfig.{name} must be True or False, got {getattr(self, name)!r}")
@@ -1722,6 +1730,10 @@ _HAIR_NATURAL = ((0.05, 0.04, 0.04), (0.14, 0.09, 0.06), (0.30, 0.19, 0.11), (0.
 _GARMENT_PATTERNS = (("solid", 7), ("stripes", 3), ("bands", 2), ("checks", 1), ("plaid", 2), ("noise", 2),
                      ("blobs", 1), ("print", 2), ("speckle", 1))
 _BOTTOM_PATTERNS = (("solid", 6), ("speckle", 4), ("noise", 2), ("plaid", 1), ("stripes", 1), ("checks", 1))
+# everyday clothes (RenderConfig.clothing_palette = "everyday"): mostly plain cloth
+_EVERYDAY_GARMENT_PATTERNS = (("solid", 12), ("speckle", 3), ("stripes", 1), ("bands", 1), ("checks", 1), ("plaid", 1),
+                              ("print", 1))
+_EVERYDAY_BOTTOM_PATTERNS = (("solid", 10), ("speckle", 4), ("noise", 1))
 _SURFACE_PATTERNS = (("solid", 3), ("stripes", 1), ("bands", 1), ("checks", 1), ("tiles", 2), ("planks", 2), ("speckle", 2),
                      ("mosaic", 1), ("plaid", 1), ("noise", 2), ("blobs", 1), ("print", 1))
 _PATTERN_SCALE = {"stripes": (0.012, 0.15), "bands": (0.02, 0.2), "checks": (0.03, 0.25), "plaid": (0.05, 0.3),
@@ -1742,11 +1754,22 @@ def _any_colour(rng, val=(0.04, 0.97)) -> tuple[float, float, float]:
     return _clip(colorsys.hsv_to_rgb(rng.random(), rng.uniform(0.05, 1.0), rng.uniform(*val)))
 
 
-def _textured(rng, table, colour=None, period=None) -> Material:
-    """A random material: a colour (``colour`` or any), a second colour and a pattern of ``table``."""
+def _everyday_colour(rng, val=(0.04, 0.95)) -> tuple[float, float, float]:
+    """A colour as everyday clothes have them: greys, blacks and whites (45 %), muted hues (40 %:
+    saturation 0.08–0.45, value up to 0.75), now and then a vivid one (saturation 0.45–0.9)."""
+    u = rng.random()
+    if u < 0.45:
+        return _clip((rng.uniform(*val),) * 3)
+    if u < 0.85:
+        return _clip(colorsys.hsv_to_rgb(rng.random(), rng.uniform(0.08, 0.45), rng.uniform(val[0], min(val[1], 0.75))))
+    return _clip(colorsys.hsv_to_rgb(rng.random(), rng.uniform(0.45, 0.9), rng.uniform(max(val[0], 0.25), min(val[1], 0.85))))
+
+
+def _textured(rng, table, colour=None, period=None, palette=_any_colour) -> Material:
+    """A random material: a colour (``colour`` or one of ``palette``), a second colour and a pattern of ``table``."""
     pattern = _weighted(rng, table)
-    c = colour if colour is not None else _any_colour(rng)
-    c2 = _any_colour(rng) if rng.random() < 0.6 else _scaled(c, rng.uniform(0.4, 1.6))
+    c = colour if colour is not None else palette(rng)
+    c2 = palette(rng) if rng.random() < 0.6 else _scaled(c, rng.uniform(0.4, 1.6))
     lo, hi = period or _PATTERN_SCALE[pattern]
     scale = float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
     angle = 0.0 if rng.random() < 0.4 else float(rng.uniform(-math.pi / 2, math.pi / 2))
@@ -1786,14 +1809,17 @@ def _restyle(rng, cfg: RenderConfig, spec: PersonSpec, pose: str) -> PersonSpec:
             belly=float(np.clip(1.0 + v * (rng.uniform(-0.1, 0.25) + 0.7 * (build - 1.0)), 0.7, 1.6)),
         )
     if cfg.clothing_variety:
-        shirt = _textured(rng, _GARMENT_PATTERNS)
-        bottom = _textured(rng, _BOTTOM_PATTERNS, _jitter(rng, _pick(rng, _TROUSERS), 0.1) if rng.random() < 0.55 else None)
+        everyday = cfg.clothing_palette == "everyday"
+        palette = _everyday_colour if everyday else _any_colour
+        tops, bottoms = (_EVERYDAY_GARMENT_PATTERNS, _EVERYDAY_BOTTOM_PATTERNS) if everyday else (_GARMENT_PATTERNS, _BOTTOM_PATTERNS)
+        shirt = _textured(rng, tops, palette=palette)
+        bottom = _textured(rng, bottoms, _jitter(rng, _pick(rng, _TROUSERS), 0.1) if rng.random() < 0.55 else None, palette=palette)
         fields.update(
             shirt=shirt, trousers=bottom, skin=_any_skin(rng), hair=None if rng.random() < 0.08 else _any_hair(rng),
-            long_hair=bool(rng.random() < 0.35), shoes=_any_colour(rng, (0.03, 0.9)), long_sleeves=bool(rng.random() < 0.6),
+            long_hair=bool(rng.random() < 0.35), shoes=palette(rng, (0.03, 0.9)), long_sleeves=bool(rng.random() < 0.6),
             shorts=bool(rng.random() < 0.1),
-            skirt=_textured(rng, _BOTTOM_PATTERNS) if pose != "sitting" and rng.random() < 0.12 else None,
-            headwear=Material(_any_colour(rng)) if rng.random() < 0.1 else None,
+            skirt=_textured(rng, bottoms, palette=palette) if pose != "sitting" and rng.random() < 0.12 else None,
+            headwear=Material(palette(rng)) if rng.random() < 0.1 else None,
         )
     upright = pose in ("standing", "walking")
     busy = False  # hands holding something
