@@ -500,3 +500,13 @@ def test_make_dataset_recipe_fisheye_and_randomised(tmp_path, one_thread):
     for argv in (["--camera", "fisheye", "--xi", "0.9"], ["--lens", "equisolid"], ["--fov", "190"], ["--fov", "1", "2", "3"]):
         with pytest.raises(SystemExit):
             recipe.parse_args(["--out", str(tmp_path / "x"), "--num-images", "1", "--seed", "0", *argv])
+
+
+def test_every_preset_trains_on_built_ins():
+    """Each preset's dataset (or every part of a union a+b) is a built-in, so its command needs no data of the user's."""
+    from omnidrl.config import PRESETS
+
+    for name, config in PRESETS.items():
+        parts = config.data.dataset.split("+")
+        assert all(p in ds.BUILTIN_DATASETS for p in parts), (name, config.data.dataset)
+    assert PRESETS["ceiling"].data.dataset.split("+") == ["synth-ceiling", "synth-ceiling-everyday"]
