@@ -110,6 +110,9 @@ def main(argv=None) -> dict:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="write the results as JSON here")
     args = p.parse_args(argv)
+    for name in ("updates", "train_crops", "crops"):
+        if getattr(args, name) < 2:
+            p.error(f"--{name.replace('_', '-')} must be at least 2, got {getattr(args, name)}")
     torch.set_num_threads(1)
 
     from omnidrl.agent import Agent, checkpoint_config

@@ -246,6 +246,10 @@ def fit_world_box(camera, rbox: Sequence[float], *, z: float = 0.0, heights: Seq
     """
     from .geometry import box_corners, box_outline
 
+    values = list(rbox) if isinstance(rbox, (list, tuple, np.ndarray)) else None
+    if values is None or len(values) != 5 or not all(isinstance(v, (int, float, np.floating, np.integer)) and math.isfinite(v)
+                                                      for v in values) or values[2] <= 0 or values[3] <= 0:
+        raise ValueError(f"rbox must be [cx, cy, w, h, angle] with finite numbers and w, h > 0, got {rbox!r}")
     rect = rbox_corners(rbox)
     if not math.isfinite(z):
         raise ValueError(f"z must be finite, got {z!r}")

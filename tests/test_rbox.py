@@ -148,6 +148,9 @@ def test_fit_world_box_refuses_a_rectangle_off_the_floor():
     cam = _fisheye()
     with pytest.raises(ValueError, match="never meets the plane"):
         fit_world_box(cam, [127.5, 127.5, 10, 10, 0], z=5.0)  # the plane above the camera
+    for bad in ([127.5, 127.5, 10, 10], [127.5, float("nan"), 10, 10, 0], [127.5, 127.5, -1, 10, 0], "box"):
+        with pytest.raises(ValueError, match="rbox must be"):
+            fit_world_box(cam, bad)
 
 
 def _rbox_frames(tmp_path, cam, boxes_per_image, size):
