@@ -311,8 +311,8 @@ def import_rbox_dataset(out_dir: str | os.PathLike, images_dir: str | os.PathLik
     root = Path(images_dir)
     search = camera.scaled(scale) if scale != 1 else camera
     sx, sy = search.width / camera.width, search.height / camera.height
-    records, pictures, fits = [], [], []
-    for frame in tqdm(frames, desc="fitting world boxes", unit="frame", disable=not progress):
+
+    def read(frame) -> torch.Tensor:
         path = root / frame.file_name
         if not path.is_file():
             raise FileNotFoundError(f"{annotations}: image {frame.file_name!r} not found in {root}")
@@ -320,9 +320,12 @@ def import_rbox_dataset(out_dir: str | os.PathLike, images_dir: str | os.PathLik
         if tuple(image.shape[1:]) != (frame.height, frame.width) or (frame.width, frame.height) != (camera.width, camera.height):
             raise RBoxError(f"{path}: {image.shape[2]}x{image.shape[1]} pixels, its annotation says {frame.width}x{frame.height} "
                             f"and the calibration {camera.width}x{camera.height}")
-        if (search.width, search.height) != (camera.width, camera.height):
-            small = cv2.resize(image.permute(1, 2, 0).numpy(), (search.width, search.height), interpolation=cv2.INTER_AREA)
-            image = torch.from_numpy(small).permute(2, 0, 1).contiguous()
+        return image
+
+    # first every frame checked and every person fitted (nothing written yet, one frame in memory at a time) ...
+    records, fits = [], []
+    for frame in tqdm(frames, desc="fitting world boxes", unit="frame", disable=not progress):
+        read(frame)
         people = []
         for rb in frame.rboxes:
             cx, cy, w, h, angle = (float(v) for v in rb)
@@ -332,7 +335,15 @@ def import_rbox_dataset(out_dir: str | os.PathLike, images_dir: str | os.PathLik
             if iou >= min_iou:
                 people.append(PersonRecord(box=tuple(float(v) for v in box), tags=(f"rbox-iou:{iou:.3f}",)))
         records.append(ImageRecord(file=Path(frame.file_name).stem + ".png", split=split, people=people))
-        pictures.append(image)
+
+    def pictures():  # ... then the frames read again, resized and written one by one
+        for frame in frames:
+            image = read(frame)
+            if (search.width, search.height) != (camera.width, camera.height):
+                small = cv2.resize(image.permute(1, 2, 0).numpy(), (search.width, search.height), interpolation=cv2.INTER_AREA)
+                image = torch.from_numpy(small).permute(2, 0, 1).contiguous()
+            yield image
+
     meta = {"rbox_import": {"images": str(root), "annotations": str(annotations), "scale": float(scale), "min_iou": float(min_iou),
                             "people": len(fits), "mean_fit_iou": float(np.mean(fits)) if fits else None}}
-    return write_dataset(out_dir, search, records, pictures, progress=progress, name=name, meta=meta, overwrite=overwrite)
+    return write_dataset(out_dir, search, records, pictures(), progress=progress, name=name, meta=meta, overwrite=overwrite)

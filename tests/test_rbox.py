@@ -205,6 +205,36 @@ def test_import_rbox_dataset_writes_world_boxes_of_scaled_frames(tmp_path):
     assert sum(len(r.people) for r in kept.records) == 0  # nobody fits that well
 
 
+def test_import_rbox_dataset_holds_one_frame_at_a_time(tmp_path, monkeypatch):
+    """The frames are read, resized and written one by one: when a frame is decoded, no frame decoded
+    before it but the last is still alive (a whole sequence of thousands of frames never sits in memory),
+    and the images written are the frames."""
+    import gc
+    import weakref
+
+    import cv2
+
+    import omnidrl.io
+    from omnidrl.rbox import import_rbox_dataset
+
+    cam = _fisheye(256)
+    ann = _rbox_frames(tmp_path, cam, [[(1.6, 0.4, 0.0, 0.6, 1.7)]] * 4, 256)
+    decode, alive, most = omnidrl.io.decode_image, [], [0]
+
+    def counting(data, where):
+        gc.collect()
+        most[0] = max(most[0], sum(r() is not None for r in alive))
+        image = decode(data, where)
+        alive.append(weakref.ref(image))
+        return image
+
+    monkeypatch.setattr(omnidrl.io, "decode_image", counting)
+    ds = import_rbox_dataset(tmp_path / "ds", tmp_path / "frames", ann, cam, progress=False)
+    assert len(alive) == 8 and most[0] <= 1  # each frame read twice (checked and fitted, then written)
+    written = cv2.imread(str(tmp_path / "ds" / "images" / "f2.png"))
+    assert np.array_equal(written, cv2.imread(str(tmp_path / "frames" / "f2.jpg"))) and len(ds) == 4
+
+
 def test_import_rbox_dataset_refuses_bad_frames(tmp_path):
     from omnidrl.rbox import import_rbox_dataset
 
