@@ -285,11 +285,11 @@ PRESETS: dict[str, Config] = {
     "dr": dataclasses.replace(_QUICK, name="dr").replace(dataset="synth-dr"),
     # a ceiling fisheye looking down at seated and standing people: two rings of eight start boxes (people sit all
     # over the room, far from the axis too); both looks of the ceiling scenes, the wild and the everyday (classifiers
-    # trained on the everyday look told real people from the rest better, docs/results.md); 60k frames (about
-    # 45-50 minutes on one core); quick's training otherwise
+    # trained on the everyday look told real people from the rest better, docs/results.md); 40k frames, what
+    # fits the half hour on one core (docs/results.md); quick's training otherwise
     "ceiling": dataclasses.replace(_QUICK, name="ceiling").replace(dataset="synth-ceiling+synth-ceiling-everyday",
                                                                     start_rho=(1.0, 2.2), start_size=(1.2, 1.8), num_starts=8,
-                                                                    total_frames=60_032),  # 938 batches of 64
+                                                                    total_frames=40_000),  # 625 batches of 64
     # the paper's scale, for a GPU: 224x224 crops, about 1e6 steps, C = 15000, lr 1e-4
     "paper": Config(
         "paper",
