@@ -28,20 +28,6 @@ from pathlib import Path
 import torch
 
 
-def roc_auc(scores: torch.Tensor, labels: torch.Tensor) -> float:
-    """The probability that a random positive scores above a random negative (ties count half)."""
-    pos, neg = scores[labels == 1].double(), scores[labels == 0].double()
-    if pos.numel() == 0 or neg.numel() == 0:
-        return float("nan")
-    ranks = torch.cat((pos, neg)).argsort().argsort().double() + 1  # ranks, ties broken by order, then averaged below
-    allv = torch.cat((pos, neg))
-    uniq, inverse = torch.unique(allv, return_inverse=True)
-    mean_rank = torch.zeros(uniq.numel(), dtype=torch.float64).index_add_(0, inverse, ranks)
-    mean_rank /= torch.bincount(inverse, minlength=uniq.numel()).double()
-    r = mean_rank[inverse][: pos.numel()].sum()
-    return float((r - pos.numel() * (pos.numel() + 1) / 2) / (pos.numel() * neg.numel()))
-
-
 def start_crops(dataset, config, count: int, seed: int, positive_prob: float):
     """``count`` crops of the preset's jittered starts on ``dataset``'s images with their labels."""
     from omnidrl.envs import make_env
@@ -120,6 +106,7 @@ def main(argv=None) -> dict:
     from omnidrl.config import get_preset
     from omnidrl.data import get_dataset
     from omnidrl.envs import make_env
+    from omnidrl.evaluation import roc_auc
 
     t0 = time.perf_counter()
     if args.checkpoint:

@@ -11,6 +11,11 @@ Protocol (for every test image):
    trigger: that box is the detection. Steps are counted from the first start's first
    action until that trigger (runs that ended without a trigger count all their steps).
 
+Beyond the paper (``evaluate(..., accept_timeouts=p)``, multi-task agents): a run that ran out
+of steps without triggering is refined too (with a refiner), and when the classifier gives the
+crop of its box P(pedestrian) ≥ p it is *accepted*: the search stops there as at a trigger,
+and that box is the detection.
+
 Runs are executed batched and in parallel; the sequential reading above is applied
 afterwards, which gives the same result as running them one after the other.
 
@@ -30,17 +35,17 @@ from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from tqdm.auto import tqdm
 
-from .envs.base import TRIGGER, BoxSearchEnv
+from .envs.base import TRIGGER, BoxSearchEnv, as_pixels
 
 __all__ = [
-    "RunRecords", "run_pairs", "score_starts", "select_pairs", "detection_metrics", "evaluate", "format_paper_table",
-    "match_detections", "matched_ious", "average_precision", "multi_person_metrics",
+    "RunRecords", "run_pairs", "score_starts", "box_scores", "select_pairs", "detection_metrics", "evaluate", "format_paper_table",
+    "match_detections", "matched_ious", "average_precision", "roc_auc", "multi_person_metrics",
 ]
 
 
@@ -51,7 +56,9 @@ class RunRecords:
     image_index, start_index: which run; score: its start's score; triggered: whether
     it ended with a trigger; steps: actions taken; iou: IoU with the target when it
     ended; box, target_box (R, D): the final box and its target; confidence: the
-    trigger's action value at the end (NaN when the policy gives none).
+    trigger's action value at the end (NaN when the policy gives none); accepted: runs
+    that ran out of steps and whose box the classifier accepted (None: no such rule);
+    verified: the classifier's P(pedestrian) of each run's final box (None: not scored).
     """
 
     image_index: Tensor
@@ -63,6 +70,8 @@ class RunRecords:
     box: Tensor
     target_box: Tensor
     confidence: Tensor
+    accepted: Tensor | None = None
+    verified: Tensor | None = None
 
 
 def score_starts(env: BoxSearchEnv, scorer: Callable[[TensorDictBase], Tensor] | None, num_images: int | None = None,
@@ -217,7 +226,7 @@ def detection_metrics(records: RunRecords, rank: Tensor, num_images: int, iou_th
         if det_run[img] >= 0:
             continue  # the search of this image already stopped at a trigger
         steps_total[img] += float(records.steps[i])
-        if bool(records.triggered[i]):
+        if bool(records.triggered[i]) or (records.accepted is not None and bool(records.accepted[i])):
             det_run[img] = i
     detected = det_run >= 0
     runs = det_run[detected]
@@ -230,6 +239,8 @@ def detection_metrics(records: RunRecords, rank: Tensor, num_images: int, iou_th
         "avg_iou": float(ious.mean()) if runs.numel() else 0.0,
         "correct_pct": 100.0 * float(correct.sum()) / max(num_images, 1),
     }
+    if records.accepted is not None:  # detections that are accepted time-outs, not triggers
+        metrics["accepted_detections"] = float(records.accepted[runs].sum())
     if world_boxes and runs.numel():
         err_rho = records.box[runs, 0] - records.target_box[runs, 0]
         d = records.box[runs, 1] - records.target_box[runs, 1]
@@ -245,6 +256,20 @@ def detection_metrics(records: RunRecords, rank: Tensor, num_images: int, iou_th
     return metrics
 
 
+def box_scores(env: BoxSearchEnv, scorer: Callable[[TensorDictBase], Tensor], box: Tensor, image_index: Tensor,
+               chunk: int = 256) -> Tensor:
+    """The scorer's (N,) values for the crops of boxes ``box`` (N, D) on the env's images ``image_index`` (N,),
+    cropped as the environment observes them."""
+    out = torch.empty(box.shape[0])
+    images = env.crop_images()
+    for s in range(0, box.shape[0], chunk):
+        idx = image_index[s : s + chunk].to(env.device)
+        crops, _ = env.crop(box[s : s + chunk].to(env.device, torch.float32), images, idx, idx)
+        td = TensorDict({"pixels": as_pixels(crops)}, batch_size=[idx.numel()], device=env.device)
+        out[s : s + chunk] = scorer(td).reshape(-1).float().cpu()
+    return out
+
+
 def evaluate(
     env: BoxSearchEnv,
     policy: TensorDictModuleBase,
@@ -253,30 +278,44 @@ def evaluate(
     progress: bool = True,
     on_step: Callable[[BoxSearchEnv, TensorDictBase], None] | None = None,
     refiner=None,
+    accept_timeouts: float | None = None,
 ) -> tuple[dict[str, float], RunRecords]:
     """Run the test protocol (module docstring) on every image of an eval-mode ``env``.
 
     ``scorer`` maps a TensorDict of start observations to (N,) scores (None: all starts
     run). ``refiner`` (an :class:`omnidrl.refine.Refiner`) corrects every triggered box
-    before it is scored, which is then judged against the person it overlaps most. Returns
+    before it is scored, which is then judged against the person it overlaps most.
+    ``accept_timeouts`` (needs a ``scorer``): a run that ran out of steps is refined too and
+    accepted as the detection when the scorer gives the crop of its box at least this. Returns
     the metrics (plus ``detections_per_s`` and ``net_evals_per_image``, the policy and scorer
     forward passes per image) and the per-run records.
     """
     if env.mode != "eval":
         raise ValueError("evaluate needs an environment built with mode='eval'")
+    if accept_timeouts is not None:
+        if scorer is None:
+            raise ValueError("accept_timeouts needs a scorer (a multi-task agent's classifier) to judge the runs' boxes")
+        if not 0.0 <= float(accept_timeouts) <= 1.0 or math.isnan(float(accept_timeouts)):
+            raise ValueError(f"accept_timeouts must be a probability in [0, 1], got {accept_timeouts}")
     m = env.data_images.shape[0]
     start = time.perf_counter()
     scores = score_starts(env, scorer, m)
     pairs, rank = select_pairs(scores, select_threshold if scorer is not None else None)
     res = run_pairs(env, policy, pairs, progress=progress, on_step=on_step)
     if refiner is not None:
-        res = refiner.refine_runs(env, pairs[:, 0], res)
+        res = refiner.refine_runs(env, pairs[:, 0], res, every_run=accept_timeouts is not None)
+    verified = accepted = None
+    if accept_timeouts is not None:
+        verified = box_scores(env, scorer, res["box"], pairs[:, 0])
+        accepted = ~res["triggered"] & (verified >= float(accept_timeouts))
     elapsed = time.perf_counter() - start
     records = RunRecords(
         image_index=pairs[:, 0],
         start_index=pairs[:, 1],
         score=scores[pairs[:, 0], pairs[:, 1]],
         **res,
+        accepted=accepted,
+        verified=verified,
     )
     metrics = detection_metrics(records, rank, m, env.iou_threshold, world_boxes=env.box_dim == 5)
     metrics["detections_per_s"] = m / elapsed
@@ -348,6 +387,19 @@ def average_precision(scores: Tensor, true_positive: Tensor, num_ground_truth: i
         reach = (recall >= r - 1e-12).nonzero()
         total += float(envelope[reach[0, 0]]) if reach.numel() else 0.0
     return total / recall_points
+
+
+def roc_auc(scores: torch.Tensor, labels: torch.Tensor) -> float:
+    """ROC AUC of ``scores`` (N,) for binary ``labels`` (N,): the probability that a random positive
+    scores above a random negative, ties counting half (the Mann–Whitney statistic); NaN without
+    positives or negatives."""
+    pos, neg = scores[labels == 1].double(), scores[labels == 0].double()
+    if pos.numel() == 0 or neg.numel() == 0:
+        return float("nan")
+    ordered = torch.cat((pos, neg)).sort().values
+    # each positive's mid-rank among all scores (1-based; tied scores share the mean of their ranks)
+    r = ((torch.searchsorted(ordered, pos, right=False) + torch.searchsorted(ordered, pos, right=True)).double() + 1).sum() / 2
+    return float((r - pos.numel() * (pos.numel() + 1) / 2) / (pos.numel() * neg.numel()))
 
 
 def multi_person_metrics(

@@ -289,10 +289,11 @@ class Refiner:
                 out[s : s + chunk] = decode_offsets(b, offsets)
         return out
 
-    def refine_runs(self, env, image_index: Tensor, runs: dict[str, Tensor]) -> dict[str, Tensor]:
-        """:func:`~omnidrl.evaluation.run_pairs`' results with every triggered run's ``box`` refined,
-        and its ``iou`` and ``target_box`` those of the person the refined box now overlaps most."""
-        rows = runs["triggered"].nonzero().flatten()
+    def refine_runs(self, env, image_index: Tensor, runs: dict[str, Tensor], every_run: bool = False) -> dict[str, Tensor]:
+        """:func:`~omnidrl.evaluation.run_pairs`' results with every triggered run's ``box`` refined
+        (``every_run``: those that ran out of steps too), and its ``iou`` and ``target_box`` those of
+        the person the refined box now overlaps most."""
+        rows = (torch.ones_like(runs["triggered"]) if every_run else runs["triggered"]).nonzero().flatten()
         if rows.numel() == 0:
             return runs
         dev = env.device

@@ -52,11 +52,18 @@ def main(argv=None) -> dict:
     p.add_argument("--refiner", default=None, help="a box refiner (recipes/refine_boxes.py's refiner.pt, or the name of a "
                    "shipped one; 'auto': the one shipped with a shipped agent) that corrects every detection's world box before it is scored")
     p.add_argument("--refine-iterations", type=int, default=None, help="refinements in a row (default: the refiner's own)")
+    p.add_argument("--accept-timeouts", type=float, default=None, metavar="P",
+                   help="beyond the paper's protocol: a run that ran out of steps is refined (with --refiner), and its box is "
+                        "the detection when the agent's classifier gives its crop P(pedestrian) >= P (multi-task agents)")
     p.add_argument("--rerun-spawn", action="store_true")
     p.add_argument("--rerun-connect", default=None, metavar="URL")
     args = p.parse_args(argv)
     if args.refine_iterations is not None and args.refine_iterations < 1:
         p.error("--refine-iterations must be >= 1")
+    if args.accept_timeouts is not None and not 0.0 <= args.accept_timeouts <= 1.0:
+        p.error(f"--accept-timeouts must be a probability in [0, 1], got {args.accept_timeouts}")
+    if args.accept_timeouts is not None and not args.checkpoint:
+        p.error("--accept-timeouts needs --checkpoint: a multi-task agent, whose classifier judges the runs' boxes")
     refiner = None
     if args.refiner:  # read first: a wrong file fails before the data is loaded
         with user_errors("--refiner: "):
@@ -123,17 +130,22 @@ def main(argv=None) -> dict:
         if kind != "omni":
             sys.exit("error: --refiner corrects world boxes: it needs the 'omni' environment")
         name += " + refiner"
+    if args.accept_timeouts is not None:
+        if scorer is None:
+            sys.exit("error: --accept-timeouts: this agent has no classifier to judge the runs' boxes (a multi-task agent has)")
+        name += f" (time-outs accepted at P >= {args.accept_timeouts:g})"
 
     threshold = 1e-6 if state is None else 0.5
     with torch.no_grad():
-        metrics, records = evaluate(env, policy, scorer, select_threshold=threshold, on_step=on_step, refiner=refiner)
+        metrics, records = evaluate(env, policy, scorer, select_threshold=threshold, on_step=on_step, refiner=refiner,
+                                    accept_timeouts=args.accept_timeouts)
     metrics["train_steps"] = train_steps
     if logger is not None:
         logger.log_eval(metrics)
         logger.close()
     write_json(out / ("metrics.json" if state is None else "eval_metrics.json"),
                {"method": name, "data": data, "split": args.split, "min_people": args.min_people, "overrides": overrides,
-                "refiner": args.refiner, **metrics})
+                "refiner": args.refiner, "accept_timeouts": args.accept_timeouts, **metrics})
     print(format_paper_table({name: metrics}))
     extra = {k: round(metrics[k], 4) for k in ("rmse_rho", "rmse_beta", "std_rho", "std_beta", "detections_per_s") if k in metrics}
     print(extra)

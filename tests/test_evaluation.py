@@ -12,7 +12,7 @@ from tensordict.nn import TensorDictModuleBase
 from omnidrl.camera import UnifiedCamera, look_down_pose
 from omnidrl.envs import NUM_ACTIONS, TRIGGER, OmniDetectionEnv
 from omnidrl.envs.oracle import GreedyIoUPolicy
-from omnidrl.evaluation import RunRecords, detection_metrics, evaluate, format_paper_table, run_pairs, select_pairs
+from omnidrl.evaluation import RunRecords, box_scores, detection_metrics, roc_auc, evaluate, format_paper_table, run_pairs, select_pairs
 from omnidrl.geometry import box_iou, box_mask
 
 F64 = torch.float64
@@ -68,6 +68,38 @@ def test_detection_metrics_by_hand():
     # tau moves the correct percentage only
     m2 = detection_metrics(recs, rank, num_images=4, iou_threshold=0.3)
     assert m2["correct_pct"] == pytest.approx(50.0) and m2["avg_iou"] == m["avg_iou"]
+
+
+def test_accepted_time_outs_end_the_search_where_they_stand():
+    """A run that ran out of steps but was accepted ends its image's search as a trigger would:
+    the same records as the hand-worked test above, image 0's first run (100 steps, IoU 0.1)
+    and image 2's second run accepted."""
+    recs = records([r for r, _ in ROWS])
+    rank = torch.tensor([k for _, k in ROWS])
+    recs.accepted = torch.tensor([False, False, False, True, False, False])
+    m = detection_metrics(recs, rank, num_images=4, iou_threshold=0.6)
+    assert m["avg_steps"] == pytest.approx((100 + 8 + 200 + 0) / 4)  # image 0 stops at its first run now
+    assert m["accepted_detections"] == 1 and "accepted_detections" not in detection_metrics(records([r for r, _ in ROWS]), rank, 4)
+    assert m["detections"] == 2 and m["avg_iou"] == pytest.approx((0.1 + 0.4) / 2) and m["correct_pct"] == 0.0
+    recs.accepted = torch.tensor([False, False, False, False, True, False])  # image 2: the second run read
+    m = detection_metrics(recs, rank, num_images=4, iou_threshold=0.6)
+    assert m["detections"] == 3 and m["accepted_detections"] == 1 and m["avg_steps"] == pytest.approx((112 + 8 + 200 + 0) / 4)
+    assert m["avg_iou"] == pytest.approx((0.7 + 0.4 + 0.0) / 3)
+
+
+def test_roc_auc_against_counting_pairs():
+    """The Mann–Whitney AUC from mid-ranks equals the share of (positive, negative) pairs ordered right,
+    ties counting half; by hand on a tiny case; NaN with one class only."""
+    assert roc_auc(torch.tensor([0.9, 0.1, 0.5, 0.5]), torch.tensor([1, 0, 1, 0])) == pytest.approx((1 + 1 + 1 + 0.5) / 4)
+    g = torch.Generator().manual_seed(0)
+    for n in (7, 60, 301):
+        scores = (torch.rand(n, generator=g) * 10).round() / 10  # many ties
+        labels = (torch.rand(n, generator=g) < 0.4).long()
+        labels[:2] = torch.tensor([0, 1])
+        pos, neg = scores[labels == 1], scores[labels == 0]
+        pairs = (pos[:, None] > neg[None]).double() + 0.5 * (pos[:, None] == neg[None]).double()
+        assert roc_auc(scores, labels) == pytest.approx(float(pairs.mean()), abs=1e-12)
+    assert math.isnan(roc_auc(torch.rand(5), torch.ones(5, dtype=torch.long)))
 
 
 def test_detection_metrics_edge_cases():
@@ -179,6 +211,59 @@ def test_evaluate_with_the_oracle(cam):
     metrics, recs = evaluate(env, GreedyIoUPolicy(env), None, progress=False)
     assert recs.start_index.tolist() == list(range(6)) * 3
     assert 0 <= metrics["correct_pct"] <= 100
+
+
+def red_fraction(td):
+    """A classifier of the painted scenes: the share of a crop's pixels that are the people's red."""
+    px = td["pixels"].float()
+    scale = 255.0 if px.max() > 1.5 else 1.0  # uint8 or [0, 1] crops alike
+    return ((px[:, 0] > 0.5 * scale) & (px[:, 1] < 0.4 * scale)).float().mean((1, 2))
+
+
+def test_box_scores_crop_the_boxes_as_the_env_observes_them(cam):
+    env = eval_env(cam, num_envs=4)
+    truth = torch.tensor(PEOPLE)
+    away = truth.clone()
+    away[:, 1] += math.pi  # the far side of the mirror: no red there
+    scores = box_scores(env, red_fraction, torch.cat((truth, away)), torch.arange(3).repeat(2), chunk=2)
+    assert (scores[:3] > 0.3).all() and (scores[3:] == 0).all()
+    # the same numbers as the classifier on the observation of a run standing on that box: its first reset
+    td = env.reset()
+    first = box_scores(env, red_fraction, td["box"].cpu(), td["image_index"].reshape(-1).cpu())
+    torch.testing.assert_close(first, red_fraction(td).reshape(-1).float(), rtol=0, atol=1e-6)
+
+
+class NeverTrigger(TensorDictModuleBase):
+    """Always moves (rho+): every run ends at the step limit."""
+
+    in_keys = ["step_count"]
+    out_keys = ["action", "action_value"]
+
+    def forward(self, td):
+        action = torch.zeros(td.shape[0], dtype=torch.long)
+        td.set("action", torch.nn.functional.one_hot(action, NUM_ACTIONS))
+        td.set("action_value", torch.nn.functional.one_hot(action, NUM_ACTIONS).float())
+        return td
+
+
+def test_evaluate_accepting_time_outs(cam):
+    """Runs that never trigger; accepted at P >= 0, each image's search stops at its first run (two
+    steps an image), and the detection is that run's box; at P >= 1 nothing is accepted."""
+    env = eval_env(cam, num_envs=8, max_steps=2)
+    plain, recs = evaluate(env, NeverTrigger(), red_fraction, select_threshold=1e-6, progress=False)
+    assert not recs.triggered.any() and plain["detections"] == 0 and recs.accepted is None
+    m, recs = evaluate(env, NeverTrigger(), red_fraction, select_threshold=1e-6, progress=False, accept_timeouts=0.0)
+    assert recs.accepted.all() and m["detections"] == 3 and m["avg_steps"] == 2.0 and m["accepted_detections"] == 3
+    torch.testing.assert_close(recs.verified, box_scores(env, red_fraction, recs.box, recs.image_index))
+    first = torch.stack([torch.nonzero(recs.image_index == i)[0, 0] for i in range(3)])
+    assert m["avg_iou"] == pytest.approx(recs.iou[first].mean().item())
+    assert float(recs.verified.max()) < 1.0  # a crop with context around the box is never all red
+    m, recs = evaluate(env, NeverTrigger(), red_fraction, select_threshold=1e-6, progress=False, accept_timeouts=1.0)
+    assert m["detections"] == 0 and not recs.accepted.any()
+    with pytest.raises(ValueError, match="needs a scorer"):
+        evaluate(env, NeverTrigger(), None, progress=False, accept_timeouts=0.5)
+    with pytest.raises(ValueError, match="probability"):
+        evaluate(env, NeverTrigger(), red_fraction, progress=False, accept_timeouts=1.5)
 
 
 def test_evaluate_needs_an_eval_env(cam):

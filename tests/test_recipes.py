@@ -120,6 +120,8 @@ def start_dependents(runs) -> None:
     (runs.base / "frozen").mkdir()
     shutil.copy(out / "checkpoint.pt", runs.base / "frozen" / "checkpoint.pt")
     runs.start("evaluate", "evaluate.py", "--checkpoint", runs.base / "frozen" / "checkpoint.pt", "--no-record", background=True)
+    runs.start("evaluate_accept", "evaluate.py", "--checkpoint", runs.base / "frozen" / "checkpoint.pt", "--no-record",
+               "--set", "max_steps=1", "--accept-timeouts", "0", "--out", runs.base / "accept", background=True)
     runs.start("resume", "multitask_ddqn.py", "--preset", "smoke", "--data", runs.data, "--frames", 96, "--out", out, "--resume", *OVERRIDES)
 
 
@@ -192,6 +194,11 @@ def test_evaluate_checkpoint(runs):
     res = runs.ok("evaluate")
     metrics = check_metrics(runs.base / "frozen" / "eval_metrics.json", 48)  # train_steps: the checkpoint's frames
     assert metrics["images"] == 1 and "avg steps" in res.stdout
+    # time-outs accepted at P >= 0 after one step a run: the image's first run is its detection, a time-out or a trigger
+    res = runs.ok("evaluate_accept")
+    accept = json.loads((runs.base / "accept" / "eval_metrics.json").read_text())
+    assert accept["accept_timeouts"] == 0.0 and accept["detections"] == 1 and accept["avg_steps"] == 1.0
+    assert accept["accepted_detections"] in (0.0, 1.0) and "time-outs accepted at P >= 0" in res.stdout
 
 
 def test_evaluate_oracle(runs):

@@ -224,7 +224,7 @@ def test_box_features_are_in_range():
                                atol=1e-6, rtol=0)
 
 
-def test_the_refine_recipe_and_evaluate_with_its_refiner(tmp_path, write_tiny_dataset):
+def test_the_refine_recipe_and_evaluate_with_its_refiner(tmp_path, write_tiny_dataset, capsys):
     import json
     import runpy
 
@@ -247,3 +247,9 @@ def test_the_refine_recipe_and_evaluate_with_its_refiner(tmp_path, write_tiny_da
     with pytest.raises(SystemExit, match="--refiner: checkpoint not found"):
         evaluate(["--policy", "oracle", "--preset", "smoke", "--data", data, "--refiner", str(tmp_path / "absent.pt"),
                   "--no-record", "--out", str(out)])
+    # accepting time-outs needs an agent's classifier, and a probability
+    for extra, message in ((["--policy", "oracle", "--accept-timeouts", "0.5"], "needs --checkpoint"),
+                           (["--checkpoint", "catadioptric", "--accept-timeouts", "1.5"], "probability in [0, 1]")):
+        with pytest.raises(SystemExit):
+            evaluate([*extra, "--data", data, "--no-record", "--out", str(out)])
+        assert message in capsys.readouterr().err
