@@ -307,16 +307,16 @@ def test_opencv_backend_samples_within_a_grey_level_of_grid_sample():
         sample_grid(uint8, grid, slots, "cv2")
 
 
-@pytest.mark.parametrize("share", [True, False])
-def test_an_opencv_environment_observes_the_kornia_crops_within_two_grey_levels(cam, share):
-    """The same search through both backends: uint8 pixels within 255/64 + 1 grey levels of each other (see the
-    test above), a fraction of one on average, the same boxes; without crop_bounds the key is in neither the
-    observation nor the spec."""
+@pytest.mark.parametrize("share, mode", [(True, "rectified"), (False, "rectified"), (True, "enclosing")])
+def test_an_opencv_environment_observes_the_kornia_crops_within_two_grey_levels(cam, share, mode):
+    """The same search through both backends, in both crop modes: uint8 pixels within 255/64 + 1 grey levels of
+    each other (see the test above), a fraction of one on average, the same boxes; without crop_bounds the key is
+    in neither the observation nor the spec."""
     images = _smooth_images(2, SIZE, SIZE, seed=5).add(0.5).to(torch.uint8)
     gt, valid = torch.tensor([[PERSON], [OTHER]], dtype=torch.float32), torch.ones(2, 1, dtype=torch.bool)
     obs = {}
     for backend in ("kornia", "opencv"):
-        env = OmniDetectionEnv(cam, images, gt, valid, num_envs=4, mode="eval", crop_size=24, crop_mode="rectified",
+        env = OmniDetectionEnv(cam, images, gt, valid, num_envs=4, mode="eval", crop_size=24, crop_mode=mode,
                                crop_grid=8, crop_backend=backend, share_images=share, crop_bounds=backend == "kornia")
         td = env.reset()
         steps = [td]

@@ -850,8 +850,10 @@ def crop_rectangles(images: Tensor, rects: Tensor, size: int, slots: Tensor | No
     perspective warp, which costs 7–12 times more at these sizes (``bench/env.py``).
     """
     n, (h, w) = rects.shape[0], images.shape[-2:]
-    t = torch.linspace(0.0, 1.0, size, device=images.device, dtype=images.dtype)
-    rects = rects.to(images.dtype)
+    # the grid in floating point whatever the images hold (uint8 frames of the opencv backend included)
+    dtype = images.dtype if images.dtype.is_floating_point else torch.float32
+    t = torch.linspace(0.0, 1.0, size, device=images.device, dtype=dtype)
+    rects = rects.to(dtype)
     u = rects[:, 0:1] + t * (rects[:, 2:3] - rects[:, 0:1])  # (N, size)
     v = rects[:, 1:2] + t * (rects[:, 3:4] - rects[:, 1:2])
     gx = (2 * u / max(w - 1, 1) - 1)[:, None, :].expand(n, size, size)
