@@ -10,7 +10,8 @@
    frame's best start, as the paper's test protocol does). Agents without a classifier run
    from every start.
 2. **Runs.** Each run takes at most ``max_steps`` actions; a run that ends with a trigger
-   proposes its box.
+   proposes its box (with ``accept_timeouts`` = P, so does a run that ran out of steps, kept
+   when its score, step 3, is at least P).
 3. **Scores.** A proposal's score is the classifier's P(pedestrian) of the crop of its final
    box (multi-task agents) or the logistic of the trigger's Q-value (others).
 4. **Merging.** Proposals of one frame are merged greedily by score: a proposal whose IoU
@@ -181,6 +182,9 @@ class Detector:
             batch (the greedy IoU oracle) needs False.
         refiner: a :class:`~omnidrl.refine.Refiner` that corrects every triggered box before
             it is scored, merged and reported (None: the agent's boxes as they are).
+        accept_timeouts: also propose the boxes of runs that ran out of steps without a trigger,
+            kept when they score at least this (None: triggers only, the paper's reading; see
+            :func:`omnidrl.evaluation.evaluate`'s rule of the same name).
         crop_backend: how crops are resampled (see :func:`~omnidrl.envs.base.sample_grid`):
             ``"auto"``: ``DETECT_CROP_BACKEND`` (OpenCV) on the CPU, the agent's own elsewhere;
             or ``"opencv"``, ``"kornia"``, ``"torch"``.
@@ -204,6 +208,7 @@ class Detector:
         refiner=None,
         crop_backend: str = "auto",
         device: str | torch.device = "cpu",
+        accept_timeouts: float | None = None,
     ) -> None:
         if int(rounds) != rounds or rounds < 1:
             raise ValueError(f"rounds must be an integer >= 1, got {rounds!r}")
@@ -211,6 +216,8 @@ class Detector:
                             ("min_score", min_score)):
             if not (isinstance(value, (int, float)) and 0.0 <= value <= 1.0):
                 raise ValueError(f"{name} must be a number in [0, 1], got {value!r}")
+        if accept_timeouts is not None and not (isinstance(accept_timeouts, (int, float)) and 0.0 <= accept_timeouts <= 1.0):
+            raise ValueError(f"accept_timeouts must be a number in [0, 1] or None, got {accept_timeouts!r}")
         if num_envs is not None and (int(num_envs) != num_envs or num_envs < 1):
             raise ValueError(f"num_envs must be a positive integer or None, got {num_envs!r}")
         self.camera = camera
@@ -226,6 +233,7 @@ class Detector:
         self.crop_grid = check_crop_grid(crop_grid)
         self.skip_idle = bool(skip_idle)
         self.refiner = refiner
+        self.accept_timeouts = None if accept_timeouts is None else float(accept_timeouts)
         self.device = torch.device(device)
         if crop_backend == "auto":
             crop_backend = DETECT_CROP_BACKEND if self.device.type == "cpu" else self.env_options.get("crop_backend", "kornia")
@@ -393,7 +401,7 @@ class Detector:
             else:
                 res = run_pairs(env, self.policy, pairs, skip_idle=self.skip_idle)
             self.net_evals += int(res["steps"].sum())
-            hit = res["triggered"]
+            hit = res["triggered"] if self.accept_timeouts is None else torch.ones_like(res["triggered"])
             if not hit.any():
                 break
             boxes, images = res["box"][hit], pairs[hit, 0]
@@ -401,6 +409,11 @@ class Detector:
                 boxes = self.refiner.refine(env, boxes.to(env.device), images.to(env.device), images=env.crop_images()).cpu()
                 self.net_evals += boxes.shape[0] * self.refiner.iterations
             score = self._proposal_scores(env, boxes, images, res["confidence"][hit])
+            if self.accept_timeouts is not None:  # the time-outs scoring below the bar are no proposals
+                keep = res["triggered"] | (score >= self.accept_timeouts)
+                boxes, images, score = boxes[keep], images[keep], score[keep]
+                if not keep.any():
+                    break
             active = torch.zeros(b, dtype=torch.bool)
             outlines = box_outline(self._iou_camera, boxes.to(torch.float64))  # (n, V, 2) pixels
             rects = torch.cat((outlines.amin(1) - 2.0, outlines.amax(1) + 2.0), -1)  # (n, 4) u0, v0, u1, v1
