@@ -29,6 +29,26 @@ def one_thread():
     torch.set_num_threads(before)
 
 
+@pytest.fixture(scope="session")
+def never_trigger():
+    """A policy that always moves (rho+): every run ends at the step limit without a trigger."""
+    from tensordict.nn import TensorDictModuleBase
+
+    from omnidrl.envs import NUM_ACTIONS
+
+    class NeverTrigger(TensorDictModuleBase):
+        in_keys = ["step_count"]
+        out_keys = ["action", "action_value"]
+
+        def forward(self, td):
+            action = torch.nn.functional.one_hot(torch.zeros(td.shape[0], dtype=torch.long), NUM_ACTIONS)
+            td.set("action", action)
+            td.set("action_value", action.float())
+            return td
+
+    return NeverTrigger()
+
+
 TINY_BOXES = [(2.0, 0.4, 0.0, 0.6, 1.7), (2.5, -1.2, 0.0, 0.6, 1.7), (1.8, 2.5, 0.0, 0.6, 1.7), (2.2, -0.3, 0.0, 0.6, 1.7)]
 
 

@@ -125,16 +125,6 @@ def test_detector_proposals_outlines_and_duplicates(cam):
     assert torch.allclose(got, torch.stack(greedy), atol=1e-6)
 
 
-class NeverTrigger:
-    """Always moves (rho+): every run ends at the step limit without a trigger."""
-
-    def __call__(self, td):
-        action = torch.zeros(td.shape[0], dtype=torch.long)
-        td.set("action", torch.nn.functional.one_hot(action, NUM_ACTIONS))
-        td.set("action_value", torch.nn.functional.one_hot(action, NUM_ACTIONS).float())
-        return td
-
-
 def red_share(td):
     """A classifier of the painted frames: the share of a crop's pixels in the people's red."""
     px = td["pixels"].float()
@@ -142,13 +132,13 @@ def red_share(td):
     return ((px[:, 0] > 0.6 * scale) & (px[:, 1] < 0.4 * scale)).float().mean((1, 2))
 
 
-def test_detector_accepting_time_outs(cam):
+def test_detector_accepting_time_outs(cam, never_trigger):
     """Runs that never trigger propose nothing, unless time-outs are accepted: then every run's last box is a
     proposal, kept when it scores at least the bar, and scored as any proposal is."""
     frames = torch.stack([painted(cam, PEOPLE[:1]), painted(cam, [])])
     opts = dict(env_options={"crop_size": 16, "max_steps": 1}, select_threshold=0.0, rounds=1, num_envs=12, merge_iou=1.0)
-    assert Detector(cam, NeverTrigger(), red_share, **opts).detect(frames) == [[], []]
-    every = Detector(cam, NeverTrigger(), red_share, accept_timeouts=0.0, **opts).detect(frames)
+    assert Detector(cam, never_trigger, red_share, **opts).detect(frames) == [[], []]
+    every = Detector(cam, never_trigger, red_share, accept_timeouts=0.0, **opts).detect(frames)
     assert [len(d) for d in every] == [6, 6]  # every start's one-step box, none merged (merge_iou 1)
     # the score is the classifier's on the crop of the reported box, as for triggered proposals
     env = OmniDetectionEnv(cam, frames, torch.zeros(2, 1, 5), torch.zeros(2, 1, dtype=torch.bool), mode="eval", crop_size=16)
@@ -161,10 +151,10 @@ def test_detector_accepting_time_outs(cam):
     assert sorted(d.score for d in every[0]) == pytest.approx(sorted(ref.tolist()), abs=1e-5)
     assert max(d.score for d in every[1]) == 0.0 and max(d.score for d in every[0]) > 0.1  # the person is red
     bar = max(d.score for d in every[0]) - 1e-6
-    kept = Detector(cam, NeverTrigger(), red_share, accept_timeouts=bar, **opts).detect(frames)
+    kept = Detector(cam, never_trigger, red_share, accept_timeouts=bar, **opts).detect(frames)
     assert [len(d) for d in kept] == [1, 0] and kept[0][0].box == pytest.approx(max(every[0], key=lambda d: d.score).box)
     with pytest.raises(ValueError, match="accept_timeouts"):
-        Detector(cam, NeverTrigger(), red_share, accept_timeouts=2.0)
+        Detector(cam, never_trigger, red_share, accept_timeouts=2.0)
 
 
 class ShiftOutwards:

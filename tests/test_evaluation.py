@@ -233,37 +233,24 @@ def test_box_scores_crop_the_boxes_as_the_env_observes_them(cam):
     torch.testing.assert_close(first, red_fraction(td).reshape(-1).float(), rtol=0, atol=1e-6)
 
 
-class NeverTrigger(TensorDictModuleBase):
-    """Always moves (rho+): every run ends at the step limit."""
-
-    in_keys = ["step_count"]
-    out_keys = ["action", "action_value"]
-
-    def forward(self, td):
-        action = torch.zeros(td.shape[0], dtype=torch.long)
-        td.set("action", torch.nn.functional.one_hot(action, NUM_ACTIONS))
-        td.set("action_value", torch.nn.functional.one_hot(action, NUM_ACTIONS).float())
-        return td
-
-
-def test_evaluate_accepting_time_outs(cam):
+def test_evaluate_accepting_time_outs(cam, never_trigger):
     """Runs that never trigger; accepted at P >= 0, each image's search stops at its first run (two
     steps an image), and the detection is that run's box; at P >= 1 nothing is accepted."""
     env = eval_env(cam, num_envs=8, max_steps=2)
-    plain, recs = evaluate(env, NeverTrigger(), red_fraction, select_threshold=1e-6, progress=False)
+    plain, recs = evaluate(env, never_trigger, red_fraction, select_threshold=1e-6, progress=False)
     assert not recs.triggered.any() and plain["detections"] == 0 and recs.accepted is None
-    m, recs = evaluate(env, NeverTrigger(), red_fraction, select_threshold=1e-6, progress=False, accept_timeouts=0.0)
+    m, recs = evaluate(env, never_trigger, red_fraction, select_threshold=1e-6, progress=False, accept_timeouts=0.0)
     assert recs.accepted.all() and m["detections"] == 3 and m["avg_steps"] == 2.0 and m["accepted_detections"] == 3
     torch.testing.assert_close(recs.verified, box_scores(env, red_fraction, recs.box, recs.image_index))
     first = torch.stack([torch.nonzero(recs.image_index == i)[0, 0] for i in range(3)])
     assert m["avg_iou"] == pytest.approx(recs.iou[first].mean().item())
     assert float(recs.verified.max()) < 1.0  # a crop with context around the box is never all red
-    m, recs = evaluate(env, NeverTrigger(), red_fraction, select_threshold=1e-6, progress=False, accept_timeouts=1.0)
+    m, recs = evaluate(env, never_trigger, red_fraction, select_threshold=1e-6, progress=False, accept_timeouts=1.0)
     assert m["detections"] == 0 and not recs.accepted.any()
     with pytest.raises(ValueError, match="needs a scorer"):
-        evaluate(env, NeverTrigger(), None, progress=False, accept_timeouts=0.5)
+        evaluate(env, never_trigger, None, progress=False, accept_timeouts=0.5)
     with pytest.raises(ValueError, match="probability"):
-        evaluate(env, NeverTrigger(), red_fraction, progress=False, accept_timeouts=1.5)
+        evaluate(env, never_trigger, red_fraction, progress=False, accept_timeouts=1.5)
 
 
 def test_evaluate_needs_an_eval_env(cam):
