@@ -52,9 +52,9 @@ from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 
 from .envs import OmniDetectionEnv
-from .envs.base import CROP_BACKENDS, as_pixels
+from .envs.base import CROP_BACKENDS
 from .envs.omni import check_crop_grid
-from .evaluation import run_pairs
+from .evaluation import box_scores, run_pairs
 from .geometry import box_iou, box_mask_windowed, box_outline
 
 # the step limit of each run in recipes/detect.py (the agents train with 100): on synth-multi's test split the shipped
@@ -331,11 +331,8 @@ class Detector:
     def _proposal_scores(self, env: OmniDetectionEnv, boxes: Tensor, images: Tensor, confidence: Tensor) -> Tensor:
         if self.scorer is None:
             return torch.sigmoid(confidence.nan_to_num(0.0))
-        idx = images.to(env.device)
-        crops, _ = env.crop(boxes.to(env.device, torch.float32), env.crop_images(), idx, idx)
-        td = TensorDict({"pixels": as_pixels(crops)}, batch_size=[boxes.shape[0]], device=env.device)
         self.net_evals += boxes.shape[0]
-        return self.scorer(td).reshape(-1).float().cpu()
+        return box_scores(env, self.scorer, boxes, images, chunk=max(boxes.shape[0], 1))  # one call, as ever
 
     def _overlaps(self, boxes: Tensor, rects: Tensor, images: Tensor, order: Tensor, kept_boxes: list[list[Tensor]],
                   kept_rects: list[list[Tensor]]) -> dict[int, list[tuple[int, float]]]:

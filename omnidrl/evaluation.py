@@ -295,7 +295,7 @@ def evaluate(
     if accept_timeouts is not None:
         if scorer is None:
             raise ValueError("accept_timeouts needs a scorer (a multi-task agent's classifier) to judge the runs' boxes")
-        if not 0.0 <= float(accept_timeouts) <= 1.0 or math.isnan(float(accept_timeouts)):
+        if not 0.0 <= float(accept_timeouts) <= 1.0:  # NaN fails the comparison too
             raise ValueError(f"accept_timeouts must be a probability in [0, 1], got {accept_timeouts}")
     m = env.data_images.shape[0]
     start = time.perf_counter()
