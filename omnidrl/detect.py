@@ -11,7 +11,8 @@
    from every start.
 2. **Runs.** Each run takes at most ``max_steps`` actions; a run that ends with a trigger
    proposes its box (with ``accept_timeouts`` = P, so does a run that ran out of steps, kept
-   when its score, step 3, is at least P).
+   when its score, step 3, is at least P; with ``retry_timeouts``, a run that ran out of steps
+   is refined and searched again from there, and a trigger then proposes its box).
 3. **Scores.** A proposal's score is the classifier's P(pedestrian) of the crop of its final
    box (multi-task agents) or the logistic of the trigger's Q-value (others).
 4. **Merging.** Proposals of one frame are merged greedily by score: a proposal whose IoU
@@ -185,6 +186,9 @@ class Detector:
         accept_timeouts: also propose the boxes of runs that ran out of steps without a trigger,
             kept when they score at least this (None: triggers only, the paper's reading; see
             :func:`omnidrl.evaluation.evaluate`'s rule of the same name).
+        retry_timeouts: a run that ran out of steps without a trigger is refined (needs a
+            ``refiner``) and searched again from its refined box, with the same step limit; a
+            trigger there proposes its box (:func:`omnidrl.evaluation.evaluate`'s rule).
         crop_backend: how crops are resampled (see :func:`~omnidrl.envs.base.sample_grid`):
             ``"auto"``: ``DETECT_CROP_BACKEND`` (OpenCV) on the CPU, the agent's own elsewhere;
             or ``"opencv"``, ``"kornia"``, ``"torch"``.
@@ -209,6 +213,7 @@ class Detector:
         crop_backend: str = "auto",
         device: str | torch.device = "cpu",
         accept_timeouts: float | None = None,
+        retry_timeouts: bool = False,
     ) -> None:
         if int(rounds) != rounds or rounds < 1:
             raise ValueError(f"rounds must be an integer >= 1, got {rounds!r}")
@@ -218,6 +223,10 @@ class Detector:
                 raise ValueError(f"{name} must be a number in [0, 1], got {value!r}")
         if accept_timeouts is not None and not (isinstance(accept_timeouts, (int, float)) and 0.0 <= accept_timeouts <= 1.0):
             raise ValueError(f"accept_timeouts must be a number in [0, 1] or None, got {accept_timeouts!r}")
+        if retry_timeouts and refiner is None:
+            raise ValueError("retry_timeouts searches again from a run's refined box: it needs a refiner")
+        if retry_timeouts and accept_timeouts is not None:
+            raise ValueError("accept_timeouts and retry_timeouts are two rules for the same runs: choose one")
         if num_envs is not None and (int(num_envs) != num_envs or num_envs < 1):
             raise ValueError(f"num_envs must be a positive integer or None, got {num_envs!r}")
         self.camera = camera
@@ -234,6 +243,7 @@ class Detector:
         self.skip_idle = bool(skip_idle)
         self.refiner = refiner
         self.accept_timeouts = None if accept_timeouts is None else float(accept_timeouts)
+        self.retry_timeouts = bool(retry_timeouts)
         self.device = torch.device(device)
         if crop_backend == "auto":
             crop_backend = DETECT_CROP_BACKEND if self.device.type == "cpu" else self.env_options.get("crop_backend", "kornia")
@@ -319,6 +329,15 @@ class Detector:
         img, start = keep.nonzero(as_tuple=True)
         return torch.stack((img, start), -1)
 
+    def _search(self, env, pairs: Tensor, boxes: Tensor | None = None) -> dict[str, Tensor]:
+        """The runs from ``pairs`` (from ``boxes`` when given), their steps counted in :attr:`net_evals`."""
+        if self.values is not None and self.skip_idle:
+            res = env.search(self.values, pairs, boxes)
+        else:
+            res = run_pairs(env, self.policy, pairs, skip_idle=self.skip_idle, boxes=boxes)
+        self.net_evals += int(res["steps"].sum())
+        return res
+
     def _start_scores(self, env: OmniDetectionEnv, images: Tensor) -> Tensor:
         """P(pedestrian) (M, K) of the K test starts of frames ``images`` (M,): the crops a reset observes there, all
         in one call (:func:`~omnidrl.evaluation.score_starts` gives the same through the env's resets)."""
@@ -393,11 +412,15 @@ class Detector:
             if pairs.numel() == 0:
                 break
             pairs[:, 0] = live[pairs[:, 0]]  # rows of the live frames -> frame indices
-            if self.values is not None and self.skip_idle:
-                res = env.search(self.values, pairs)
-            else:
-                res = run_pairs(env, self.policy, pairs, skip_idle=self.skip_idle)
-            self.net_evals += int(res["steps"].sum())
+            res = self._search(env, pairs)
+            if self.retry_timeouts and not bool(res["triggered"].all()):  # time-outs searched again from their refined box
+                again = (~res["triggered"]).nonzero().flatten()
+                start = self.refiner.refine(env, res["box"][again].to(env.device), pairs[again, 0].to(env.device),
+                                            images=env.crop_images()).cpu()
+                self.net_evals += again.numel() * self.refiner.iterations
+                second = self._search(env, pairs[again], start)
+                for key in ("triggered", "box", "confidence"):
+                    res[key][again] = second[key]
             hit = res["triggered"] if self.accept_timeouts is None else torch.ones_like(res["triggered"])
             if not hit.any():
                 break

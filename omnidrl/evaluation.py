@@ -57,7 +57,8 @@ class RunRecords:
     it ended with a trigger; steps: actions taken; iou: IoU with the target when it
     ended; box, target_box (R, D): the final box and its target; confidence: the
     trigger's action value at the end (NaN when the policy gives none); accepted: runs
-    that ran out of steps and whose box the classifier accepted (None: no such rule);
+    that ran out of steps yet end in a detection: their box accepted by the classifier, or a
+    trigger when searched again from it (None: no such rule);
     verified: the classifier's P(pedestrian) of each run's final box (None: not scored).
     """
 
@@ -126,6 +127,7 @@ def run_pairs(
     progress: bool = False,
     on_step: Callable[[BoxSearchEnv, TensorDictBase], None] | None = None,
     skip_idle: bool = False,
+    boxes: Tensor | None = None,
 ) -> dict[str, Tensor]:
     """Run ``policy`` from each (image, start) pair (R, 2) until trigger or truncation.
 
@@ -135,12 +137,13 @@ def run_pairs(
     (they take a move that nobody reads): the same results for a fraction of the work once
     most runs are done, as the detector uses. Off by default, so the test protocol runs
     every slot as it always has (the network's batch size can change its last bits).
+    ``boxes`` (R, D): each run starts at its own box, not at its test start.
 
     Returns per-run tensors (R, …): ``triggered``, ``steps``, ``iou``, ``box``, ``target_box``,
     ``confidence``. Slots that finish are reset to the next pair, so all env slots stay busy.
     """
     r = pairs.shape[0]
-    env.set_eval_pairs(pairs)
+    env.set_eval_pairs(pairs, boxes)
     d = env.box_dim
     out = {
         "triggered": torch.zeros(r, dtype=torch.bool),
@@ -279,6 +282,7 @@ def evaluate(
     on_step: Callable[[BoxSearchEnv, TensorDictBase], None] | None = None,
     refiner=None,
     accept_timeouts: float | None = None,
+    retry_timeouts: bool = False,
 ) -> tuple[dict[str, float], RunRecords]:
     """Run the test protocol (module docstring) on every image of an eval-mode ``env``.
 
@@ -286,7 +290,10 @@ def evaluate(
     run). ``refiner`` (an :class:`omnidrl.refine.Refiner`) corrects every triggered box
     before it is scored, which is then judged against the person it overlaps most.
     ``accept_timeouts`` (needs a ``scorer``): a run that ran out of steps is refined too and
-    accepted as the detection when the scorer gives the crop of its box at least this. Returns
+    accepted as the detection when the scorer gives the crop of its box at least this.
+    ``retry_timeouts`` (needs a ``refiner``): a run that ran out of steps is refined and searched
+    again from its refined box, with the same step limit; a trigger there (refined as any) is the
+    detection, and the steps of both searches count. Returns
     the metrics (plus ``detections_per_s`` and ``net_evals_per_image``, the policy and scorer
     forward passes per image) and the per-run records.
     """
@@ -297,14 +304,29 @@ def evaluate(
             raise ValueError("accept_timeouts needs a scorer (a multi-task agent's classifier) to judge the runs' boxes")
         if not 0.0 <= float(accept_timeouts) <= 1.0:  # NaN fails the comparison too
             raise ValueError(f"accept_timeouts must be a probability in [0, 1], got {accept_timeouts}")
+    if retry_timeouts:
+        if refiner is None:
+            raise ValueError("retry_timeouts searches again from a run's refined box: it needs a refiner")
+        if accept_timeouts is not None:
+            raise ValueError("accept_timeouts and retry_timeouts are two rules for the same runs: choose one")
     m = env.data_images.shape[0]
     start = time.perf_counter()
     scores = score_starts(env, scorer, m)
     pairs, rank = select_pairs(scores, select_threshold if scorer is not None else None)
     res = run_pairs(env, policy, pairs, progress=progress, on_step=on_step)
     if refiner is not None:
-        res = refiner.refine_runs(env, pairs[:, 0], res, every_run=accept_timeouts is not None)
+        res = refiner.refine_runs(env, pairs[:, 0], res, every_run=accept_timeouts is not None or retry_timeouts)
     verified = accepted = None
+    if retry_timeouts:
+        accepted = torch.zeros_like(res["triggered"])
+        again = (~res["triggered"]).nonzero().flatten()
+        if again.numel():
+            second = run_pairs(env, policy, pairs[again], progress=progress, on_step=on_step, boxes=res["box"][again])
+            second = refiner.refine_runs(env, pairs[again, 0], second)
+            accepted[again] = second["triggered"]
+            res["steps"][again] += second["steps"]
+            for key in ("iou", "box", "target_box", "confidence"):  # where the run ends now: the second search's end
+                res[key][again] = second[key]
     if accept_timeouts is not None:
         verified = box_scores(env, scorer, res["box"], pairs[:, 0])
         accepted = ~res["triggered"] & (verified >= float(accept_timeouts))

@@ -82,6 +82,9 @@ def parse_args(argv) -> argparse.Namespace:
     p.add_argument("--accept-timeouts", type=float, default=None, metavar="P",
                    help="also propose the boxes of runs that ran out of steps without triggering, kept when they score at "
                         "least P (default: triggers only)")
+    p.add_argument("--retry-timeouts", action="store_true",
+                   help="a run that ran out of steps without triggering is refined (needs a refiner) and searched again "
+                        "from its refined box; a trigger there proposes its box")
     p.add_argument("--device", default="cpu", help="cpu, cuda, ... or auto (CUDA when available)")
     p.add_argument("--save-images", action="store_true", help="also write every frame with its detections to <out>/frames/")
     p.add_argument("--save-video", action="store_true", help="also write the frames with their detections as <out>/detections.mp4")
@@ -191,7 +194,8 @@ def main(argv=None) -> dict:
         detectors = [Detector.from_checkpoint(checkpoint, c, device=args.device, rounds=args.rounds, max_steps=args.max_steps,
                                               merge_iou=args.merge_iou, select_threshold=args.select_threshold, continue_score=args.continue_score,
                                               min_score=args.min_score, refiner=refiner, start_rings=args.start_rings,
-                                              crop_backend=args.crop_backend, accept_timeouts=args.accept_timeouts)
+                                              crop_backend=args.crop_backend, accept_timeouts=args.accept_timeouts,
+                                              retry_timeouts=args.retry_timeouts)
                      for c in search_cameras]
     except (FileNotFoundError, ValueError, CalibrationError) as exc:  # (CheckpointError is a ValueError)
         sys.exit(f"error: {exc}")

@@ -55,6 +55,9 @@ def main(argv=None) -> dict:
     p.add_argument("--accept-timeouts", type=float, default=None, metavar="P",
                    help="beyond the paper's protocol: a run that ran out of steps is refined (with --refiner), and its box is "
                         "the detection when the agent's classifier gives its crop P(pedestrian) >= P (multi-task agents)")
+    p.add_argument("--retry-timeouts", action="store_true",
+                   help="beyond the paper's protocol: a run that ran out of steps is refined (needs --refiner) and searched "
+                        "again from its refined box with the same step limit; a trigger there is the detection")
     p.add_argument("--rerun-spawn", action="store_true")
     p.add_argument("--rerun-connect", default=None, metavar="URL")
     args = p.parse_args(argv)
@@ -64,6 +67,10 @@ def main(argv=None) -> dict:
         p.error(f"--accept-timeouts must be a probability in [0, 1], got {args.accept_timeouts}")
     if args.accept_timeouts is not None and not args.checkpoint:
         p.error("--accept-timeouts needs --checkpoint: a multi-task agent, whose classifier judges the runs' boxes")
+    if args.retry_timeouts and not args.refiner:
+        p.error("--retry-timeouts searches again from a run's refined box: it needs --refiner")
+    if args.retry_timeouts and args.accept_timeouts is not None:
+        p.error("--retry-timeouts and --accept-timeouts are two rules for the same runs: choose one")
     refiner = None
     if args.refiner:  # read first: a wrong file fails before the data is loaded
         with user_errors("--refiner: "):
@@ -134,18 +141,21 @@ def main(argv=None) -> dict:
         if scorer is None:
             sys.exit("error: --accept-timeouts: this agent has no classifier to judge the runs' boxes (a multi-task agent has)")
         name += f" (time-outs accepted at P >= {args.accept_timeouts:g})"
+    if args.retry_timeouts:
+        name += " (time-outs searched again)"
 
     threshold = 1e-6 if state is None else 0.5
     with torch.no_grad():
         metrics, records = evaluate(env, policy, scorer, select_threshold=threshold, on_step=on_step, refiner=refiner,
-                                    accept_timeouts=args.accept_timeouts)
+                                    accept_timeouts=args.accept_timeouts, retry_timeouts=args.retry_timeouts)
     metrics["train_steps"] = train_steps
     if logger is not None:
         logger.log_eval(metrics)
         logger.close()
     write_json(out / ("metrics.json" if state is None else "eval_metrics.json"),
                {"method": name, "data": data, "split": args.split, "min_people": args.min_people, "overrides": overrides,
-                "refiner": args.refiner, "accept_timeouts": args.accept_timeouts, **metrics})
+                "refiner": args.refiner, "accept_timeouts": args.accept_timeouts,
+                "retry_timeouts": args.retry_timeouts, **metrics})
     print(format_paper_table({name: metrics}))
     extra = {k: round(metrics[k], 4) for k in ("rmse_rho", "rmse_beta", "std_rho", "std_beta", "detections_per_s") if k in metrics}
     print(extra)

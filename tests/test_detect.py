@@ -157,6 +157,50 @@ def test_detector_accepting_time_outs(cam, never_trigger):
         Detector(cam, never_trigger, red_share, accept_timeouts=2.0)
 
 
+class TriggerOnTheFirstPerson:
+    """Triggers where its box is the first person's (PEOPLE[0]), and turns (beta+) everywhere else."""
+
+    def __call__(self, td):
+        on = (td["box"] - torch.tensor(PEOPLE[0])).abs().amax(-1) < 1e-4
+        action = torch.where(on, TRIGGER, 2)
+        td.set("action_value", torch.nn.functional.one_hot(action, NUM_ACTIONS).float())
+        return td.set("action", torch.nn.functional.one_hot(action, NUM_ACTIONS))
+
+
+class SnapToTheFirstPerson:
+    """A stand-in refiner that puts every box on the first person, recording how many boxes it was given."""
+
+    iterations = 1
+
+    def __init__(self):
+        self.given = []
+
+    def refine(self, env, box, image_idx, images=None):
+        self.given.append(box.shape[0])
+        return torch.tensor(PEOPLE[0]).to(box).expand_as(box).clone()
+
+
+def test_detector_searching_time_outs_again(cam):
+    """Runs from the starts never reach the person; searched again from their refined box, which is on her,
+    they trigger at once: one detection there (the rest merged), and the second search's steps count."""
+    frames = torch.stack([painted(cam, PEOPLE[:1])])
+    opts = dict(env_options={"crop_size": 16, "max_steps": 2}, select_threshold=0.0, rounds=1, num_envs=6)
+    refiner = SnapToTheFirstPerson()
+    plain = Detector(cam, TriggerOnTheFirstPerson(), red_share, refiner=refiner, **opts)
+    assert plain.detect(frames) == [[]] and plain.net_evals == 6 + 6 * 2  # six starts scored, six runs of two steps
+    refiner.given.clear()
+    again = Detector(cam, TriggerOnTheFirstPerson(), red_share, refiner=refiner, retry_timeouts=True, **opts)
+    (found,) = again.detect(frames)
+    assert len(found) == 1 and found[0].box == pytest.approx(PEOPLE[0], abs=1e-5)
+    assert refiner.given == [6, 6]  # the six time-outs, then their six triggers
+    # starts scored, first runs, refinements, second runs of one step, refinements, proposals scored
+    assert again.net_evals == 6 + 12 + 6 + 6 + 6 + 6
+    with pytest.raises(ValueError, match="needs a refiner"):
+        Detector(cam, TriggerOnTheFirstPerson(), red_share, retry_timeouts=True)
+    with pytest.raises(ValueError, match="choose one"):
+        Detector(cam, TriggerOnTheFirstPerson(), red_share, refiner=refiner, retry_timeouts=True, accept_timeouts=0.5)
+
+
 class ShiftOutwards:
     """A stand-in refiner: every box 10 % further from the axis and 0.05 rad turned, recording what it was given."""
 
@@ -594,6 +638,13 @@ def test_detector_search_without_tensordicts_is_run_pairs():
     assert torch.equal(got["triggered"], want["triggered"]) and torch.equal(got["steps"], want["steps"])
     torch.testing.assert_close(got["box"], want["box"], rtol=0, atol=1e-5)
     torch.testing.assert_close(got["confidence"], want["confidence"], rtol=0, atol=1e-4)
+    # and from given boxes (a second search from where the first runs ended): the same again
+    with torch.no_grad():
+        want = run_pairs(env, detector.policy, pairs, skip_idle=True, boxes=got["box"])
+        again = env.search(detector.values, pairs, got["box"])
+    assert torch.equal(again["triggered"], want["triggered"]) and torch.equal(again["steps"], want["steps"])
+    torch.testing.assert_close(again["box"], want["box"], rtol=0, atol=1e-5)
+    assert not torch.equal(again["steps"], got["steps"])  # they did start elsewhere
     fast = detector.detect(frames)
     detector.values = None  # the TensorDict path: run_pairs with the greedy policy
     slow = detector.detect(frames)

@@ -253,6 +253,81 @@ def test_evaluate_accepting_time_outs(cam, never_trigger):
         evaluate(env, never_trigger, red_fraction, progress=False, accept_timeouts=1.5)
 
 
+def test_run_pairs_from_given_boxes(cam):
+    """Runs start at the boxes given, one per pair (their start index still reported), and move from there."""
+    env = eval_env(cam, num_envs=4)
+    pairs = torch.tensor([[0, 1], [1, 3], [2, 0], [0, 2], [1, 0]])
+    boxes = torch.tensor([[1.5, 0.3, 0.0, 0.5, 1.6], [2.0, -1.0, 0.0, 1.0, 1.8], [1.2, 2.0, 0.0, 0.8, 1.7],
+                          [2.2, 0.1, 0.0, 0.6, 1.7], [1.0, 0.0, 0.0, 0.4, 1.5]])
+    out = run_pairs(env, TriggerAfterStartIndex(), pairs, boxes=boxes)
+    assert out["triggered"].all() and torch.equal(out["steps"], pairs[:, 1] + 1)
+    moved = boxes.clone()
+    moved[:, 0] += 0.2 * boxes[:, 3] * pairs[:, 1].float()  # start_index moves outwards by 0.2 w each
+    torch.testing.assert_close(out["box"], moved, rtol=0, atol=1e-5)
+    # the IoU is the ended box's own, against the image's person
+    truth = torch.tensor(PEOPLE, dtype=F64)[pairs[:, 0]]
+    iou = torch.stack([box_iou(cam, b[None].double(), t)[0] for b, t in zip(out["box"], truth)])
+    torch.testing.assert_close(out["iou"].double(), iou, rtol=0, atol=2e-3)
+    # the next walk without boxes starts at the test starts again
+    env.set_eval_pairs(None)
+    out = run_pairs(env, TriggerAfterStartIndex(), pairs)
+    torch.testing.assert_close(out["box"][:, 0], 1.0 + 0.32 * pairs[:, 1].float(), rtol=0, atol=1e-5)
+    with pytest.raises(ValueError, match="one per pair"):
+        env.set_eval_pairs(pairs, boxes[:2])
+    with pytest.raises(ValueError, match="finite"):
+        env.set_eval_pairs(pairs, torch.full_like(boxes, math.nan))
+    with pytest.raises(ValueError, match="needs the pairs"):
+        env.set_eval_pairs(None, boxes)
+
+
+class TriggerOnAPerson(TensorDictModuleBase):
+    """Triggers where its box is (almost exactly) a person's, and moves outwards (rho+) everywhere else."""
+
+    in_keys = ["iou"]
+    out_keys = ["action", "action_value"]
+
+    def forward(self, td):
+        action = torch.where(td["iou"][:, 0] >= 0.99, TRIGGER, 0)
+        td.set("action", torch.nn.functional.one_hot(action, NUM_ACTIONS))
+        td.set("action_value", torch.nn.functional.one_hot(action, NUM_ACTIONS).float())
+        return td
+
+
+class SnapToThePerson:
+    """A refiner that moves every box onto the first person of its image (what a perfect one would do)."""
+
+    def __init__(self) -> None:
+        from omnidrl.refine import Refiner
+
+        self.refine_runs = lambda env, image_index, runs, every_run=False: Refiner.refine_runs(self, env, image_index, runs, every_run)
+
+    def refine(self, env, box, image_idx):
+        return env.data_boxes[image_idx.to(env.device), 0].to(box)
+
+
+def test_evaluate_searching_time_outs_again(cam, never_trigger):
+    """Runs from the test starts never reach a person (3 steps each); searched again from their refined box,
+    which stands on the person, the agent triggers at once: every image is found in 3 + 1 steps."""
+    env = eval_env(cam, num_envs=8, max_steps=3)
+    policy, refiner = TriggerOnAPerson(), SnapToThePerson()
+    plain, recs = evaluate(env, policy, red_fraction, select_threshold=1e-6, progress=False, refiner=refiner)
+    assert not recs.triggered.any() and plain["detections"] == 0
+    m, recs = evaluate(env, policy, red_fraction, select_threshold=1e-6, progress=False, refiner=refiner, retry_timeouts=True)
+    assert not recs.triggered.any() and recs.accepted.all()
+    assert m["detections"] == 3 and m["accepted_detections"] == 3 and m["avg_steps"] == 4.0
+    assert m["correct_pct"] == 100.0 and m["avg_iou"] == pytest.approx(1.0, abs=1e-3)
+    assert m["rmse_rho"] == pytest.approx(0.0, abs=1e-5) and m["rmse_beta"] == pytest.approx(0.0, abs=1e-5)
+    assert torch.equal(recs.steps, torch.full_like(recs.steps, 4))
+    # a policy that never triggers gets nothing more from a second search, which costs its steps
+    m, recs = evaluate(env, never_trigger, red_fraction, select_threshold=1e-6, progress=False, refiner=refiner, retry_timeouts=True)
+    assert m["detections"] == 0 and not recs.accepted.any() and torch.equal(recs.steps, torch.full_like(recs.steps, 6))
+    assert m["avg_steps"] == pytest.approx(6.0 * len(recs.steps) / 3)
+    with pytest.raises(ValueError, match="needs a refiner"):
+        evaluate(env, policy, red_fraction, progress=False, retry_timeouts=True)
+    with pytest.raises(ValueError, match="choose one"):
+        evaluate(env, policy, red_fraction, progress=False, refiner=refiner, retry_timeouts=True, accept_timeouts=0.5)
+
+
 def test_evaluate_needs_an_eval_env(cam):
     images = torch.zeros(1, 3, 160, 160, dtype=torch.uint8)
     env = OmniDetectionEnv(cam, images, torch.tensor([[PEOPLE[0]]]), torch.ones(1, 1, dtype=torch.bool), num_envs=2, crop_size=24)

@@ -247,9 +247,18 @@ def test_the_refine_recipe_and_evaluate_with_its_refiner(tmp_path, write_tiny_da
     with pytest.raises(SystemExit, match="--refiner: checkpoint not found"):
         evaluate(["--policy", "oracle", "--preset", "smoke", "--data", data, "--refiner", str(tmp_path / "absent.pt"),
                   "--no-record", "--out", str(out)])
-    # accepting time-outs needs an agent's classifier, and a probability
+    # time-outs searched again from their refined box: the second search's steps count, at most twice the limit a run
+    m = evaluate(["--policy", "oracle", "--preset", "smoke", "--data", data, "--refiner", str(tmp_path / "ref" / "refiner.pt"),
+                  "--set", "max_steps=2", "--retry-timeouts", "--no-record", "--out", str(out)])
+    saved = json.loads((out / "metrics.json").read_text())
+    assert saved["method"].endswith("(time-outs searched again)") and saved["retry_timeouts"] is True
+    assert 0 <= saved["accepted_detections"] <= saved["detections"] and 0 < m["avg_steps"] <= 2 * 2 * 6
+    # accepting time-outs needs an agent's classifier, and a probability; a second search needs a refiner
+    ref = ["--refiner", str(tmp_path / "ref" / "refiner.pt")]
     for extra, message in ((["--policy", "oracle", "--accept-timeouts", "0.5"], "needs --checkpoint"),
-                           (["--checkpoint", "catadioptric", "--accept-timeouts", "1.5"], "probability in [0, 1]")):
+                           (["--checkpoint", "catadioptric", "--accept-timeouts", "1.5"], "probability in [0, 1]"),
+                           (["--policy", "oracle", "--retry-timeouts"], "it needs --refiner"),
+                           (["--checkpoint", "catadioptric", *ref, "--retry-timeouts", "--accept-timeouts", "0.5"], "choose one")):
         with pytest.raises(SystemExit):
             evaluate([*extra, "--data", data, "--no-record", "--out", str(out)])
         assert message in capsys.readouterr().err

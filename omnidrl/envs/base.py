@@ -196,6 +196,8 @@ class BoxSearchEnv(EnvBase):
         self.rng.manual_seed(0 if seed is None else seed)
         self._eval_counter = 0
         self._eval_pairs: Tensor | None = None
+        self._eval_boxes: Tensor | None = None  # (Q, D) start boxes of the eval pairs, None: their test starts
+        self._slot_pair = torch.zeros(num_envs, dtype=torch.long, device=self.device)  # each slot's eval pair
         self._start_target: tuple[Tensor, Tensor, Tensor] | None = None
         self._start_holds: tuple[float, Tensor] | None = None
         n, p = num_envs, gt_boxes.shape[1]
@@ -448,6 +450,8 @@ class BoxSearchEnv(EnvBase):
         n = slots.numel()
         starts = self.test_starts().to(self.device)
         if self.mode == "eval":
+            if self._eval_boxes is not None:
+                return self._eval_boxes[self._slot_pair[slots]], None
             return starts[self.start_index[slots]], None
         k = starts.shape[0]
         # most training episodes begin at a jittered test start that holds part of a person (as the
@@ -539,6 +543,7 @@ class BoxSearchEnv(EnvBase):
             pairs = self.eval_pairs()
             c = torch.arange(self._eval_counter, self._eval_counter + n) % pairs.shape[0]
             self._eval_counter += n
+            self._slot_pair[slots] = c.to(self.device)
             idx = pairs[c, 0].to(self.device)
             self.start_index[slots] = pairs[c, 1].to(self.device)
         self.image_index[slots] = idx
@@ -561,8 +566,11 @@ class BoxSearchEnv(EnvBase):
             self._eval_pairs = torch.stack((img.reshape(-1), start.reshape(-1)), -1)
         return self._eval_pairs
 
-    def set_eval_pairs(self, pairs: Tensor | None) -> None:
-        """Walk these (Q, 2) (image, start) pairs from the next evaluation reset on (None: all, in order)."""
+    def set_eval_pairs(self, pairs: Tensor | None, boxes: Tensor | None = None) -> None:
+        """Walk these (Q, 2) (image, start) pairs from the next evaluation reset on (None: all, in order).
+
+        ``boxes`` (Q, D): each run starts at its own box instead of its test start (whose index is still
+        reported as ``start_index``), e.g. to search again from where an earlier run ended."""
         if pairs is not None:
             pairs = torch.as_tensor(pairs, dtype=torch.long).cpu()
             if pairs.ndim != 2 or pairs.shape[1] != 2 or pairs.shape[0] == 0:
@@ -571,7 +579,17 @@ class BoxSearchEnv(EnvBase):
                 raise ValueError("pairs: image index out of range")
             if (pairs[:, 1] < 0).any() or (pairs[:, 1] >= self.num_starts).any():
                 raise ValueError("pairs: start index out of range")
+        if boxes is not None:
+            if pairs is None:
+                raise ValueError("boxes needs the pairs they start")
+            boxes = torch.as_tensor(boxes)
+            if boxes.shape != (pairs.shape[0], self.box_dim):
+                raise ValueError(f"boxes must have shape ({pairs.shape[0]}, {self.box_dim}), one per pair, got {tuple(boxes.shape)}")
+            if not bool(torch.isfinite(boxes).all()):
+                raise ValueError("boxes must be finite")
+            boxes = boxes.to(self.device, self.box.dtype)
         self._eval_pairs = pairs
+        self._eval_boxes = boxes
         self._eval_counter = 0
 
     # ------------------------------------------------------------------ a search without TensorDicts
@@ -633,7 +651,7 @@ class BoxSearchEnv(EnvBase):
             self.history[rows] = history
         return trigger
 
-    def search(self, values: Callable[[dict[str, Tensor]], Tensor], pairs: Tensor) -> dict[str, Tensor]:
+    def search(self, values: Callable[[dict[str, Tensor]], Tensor], pairs: Tensor, boxes: Tensor | None = None) -> dict[str, Tensor]:
         """Run a greedy policy from each (image, start) pair (R, 2) until it triggers or the run is truncated, as
         :func:`omnidrl.evaluation.run_pairs` with ``skip_idle`` does through TorchRL's ``step`` and TensorDicts,
         here with :meth:`policy_inputs` and :meth:`advance` (the same runs, tested; what a detector calls).
@@ -642,13 +660,14 @@ class BoxSearchEnv(EnvBase):
         lowest value (e.g. :meth:`omnidrl.agent.Agent.greedy_values`); the action is the first highest. Slots
         take the pairs in order as runs finish; once fewer runs are left than slots the spare ones sit idle.
         Returns per-run tensors (R, …): ``triggered``, ``steps``, ``box`` (the last box) and ``confidence``
-        (the trigger's value at the last step). Evaluation mode only."""
+        (the trigger's value at the last step). ``boxes`` (R, D): each run starts at its own box
+        (:meth:`set_eval_pairs`). Evaluation mode only."""
         if self.mode != "eval":
             raise ValueError("search walks (image, start) pairs: the environment must be in eval mode")
         if self.continue_after_trigger:
             raise ValueError("search runs one search a slot: not with continue_after_trigger")
         r = pairs.shape[0]
-        self.set_eval_pairs(pairs)
+        self.set_eval_pairs(pairs, boxes)
         out = {"triggered": torch.zeros(r, dtype=torch.bool), "steps": torch.zeros(r, dtype=torch.long),
                "box": torch.zeros(r, self.box_dim), "confidence": torch.full((r,), math.nan)}
         n = self.num_envs
