@@ -96,7 +96,9 @@ def main(argv=None) -> dict:
             cv2.putText(frame, f"{d['score']:.2f}", (int(x), int(y)), cv2.FONT_HERSHEY_SIMPLEX, 1.5, (40, 40, 230), 3)
         small = cv2.resize(frame, (1024, int(1024 * frame.shape[0] / frame.shape[1])), interpolation=cv2.INTER_AREA)
         cv2.imwrite(str(out / f"{Path(name).stem}-detections.png"), small)
-    summary = {**r, "accept_timeouts": args.accept_timeouts, "max_steps": args.max_steps, "start_rings": args.start_rings, "retry_timeouts": args.retry_timeouts, "lens": args.lens, "fov": args.fov, "height": args.height, "size": args.size, "rounds": args.rounds,
+    summary = {**r, "accept_timeouts": args.accept_timeouts, "max_steps": args.max_steps, "start_rings": args.start_rings,
+               "retry_timeouts": args.retry_timeouts, "lens": args.lens, "fov": args.fov, "height": args.height,
+               "size": args.size, "rounds": args.rounds,
                "checkpoint": args.checkpoint, "refiner": metrics.get("refiner")}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary

@@ -338,6 +338,11 @@ class Detector:
         self.net_evals += int(res["steps"].sum())
         return res
 
+    def _refine(self, env, boxes: Tensor, images: Tensor) -> Tensor:
+        """``boxes`` (n, D) of frames ``images`` (n,) through the refiner, its passes counted in :attr:`net_evals`."""
+        self.net_evals += boxes.shape[0] * self.refiner.iterations
+        return self.refiner.refine(env, boxes.to(env.device), images.to(env.device), images=env.crop_images()).cpu()
+
     def _start_scores(self, env: OmniDetectionEnv, images: Tensor) -> Tensor:
         """P(pedestrian) (M, K) of the K test starts of frames ``images`` (M,): the crops a reset observes there, all
         in one call (:func:`~omnidrl.evaluation.score_starts` gives the same through the env's resets)."""
@@ -415,10 +420,7 @@ class Detector:
             res = self._search(env, pairs)
             if self.retry_timeouts and not bool(res["triggered"].all()):  # time-outs searched again from their refined box
                 again = (~res["triggered"]).nonzero().flatten()
-                start = self.refiner.refine(env, res["box"][again].to(env.device), pairs[again, 0].to(env.device),
-                                            images=env.crop_images()).cpu()
-                self.net_evals += again.numel() * self.refiner.iterations
-                second = self._search(env, pairs[again], start)
+                second = self._search(env, pairs[again], self._refine(env, res["box"][again], pairs[again, 0]))
                 for key in ("triggered", "box", "confidence"):
                     res[key][again] = second[key]
             hit = res["triggered"] if self.accept_timeouts is None else torch.ones_like(res["triggered"])
@@ -426,8 +428,7 @@ class Detector:
                 break
             boxes, images = res["box"][hit], pairs[hit, 0]
             if self.refiner is not None:  # the refined boxes are the proposals from here on
-                boxes = self.refiner.refine(env, boxes.to(env.device), images.to(env.device), images=env.crop_images()).cpu()
-                self.net_evals += boxes.shape[0] * self.refiner.iterations
+                boxes = self._refine(env, boxes, images)
             score = self._proposal_scores(env, boxes, images, res["confidence"][hit])
             if self.accept_timeouts is not None:  # the time-outs scoring below the bar are no proposals
                 keep = res["triggered"] | (score >= self.accept_timeouts)
