@@ -41,6 +41,7 @@ def main(argv=None) -> dict:
     p.add_argument("--accept-timeouts", type=float, default=None, metavar="P", help="recipes/detect.py's --accept-timeouts")
     p.add_argument("--max-steps", type=int, default=None, help="recipes/detect.py's --max-steps (default: its own)")
     p.add_argument("--retry-timeouts", action="store_true", help="recipes/detect.py's --retry-timeouts")
+    p.add_argument("--mirror", action="store_true", help="recipes/detect.py's --mirror")
     p.add_argument("--start-rings", nargs="+", default=None, metavar="RHO", help="recipes/detect.py's --start-rings")
     p.add_argument("--draw", type=int, default=3, help="frames to draw with detections and annotations")
     p.add_argument("--out", default=None)
@@ -78,7 +79,7 @@ def main(argv=None) -> dict:
                            *(["--accept-timeouts", str(args.accept_timeouts)] if args.accept_timeouts is not None else []),
                            *(["--max-steps", str(args.max_steps)] if args.max_steps is not None else []),
                            *(["--start-rings", *args.start_rings] if args.start_rings else []),
-                           *(["--retry-timeouts"] if args.retry_timeouts else [])])
+                           *(["--retry-timeouts"] if args.retry_timeouts else []), *(["--mirror"] if args.mirror else [])])
     r = metrics["rbox"]
     print(f"{root.name}: {int(r['images'])} frames, {int(r['people'])} people: precision {r['precision']:.3f}, recall "
           f"{r['recall']:.3f}, AP50 {r['ap50']:.3f}, matched rotated-box IoU {r['matched_iou']:.3f} "
@@ -97,8 +98,8 @@ def main(argv=None) -> dict:
         small = cv2.resize(frame, (1024, int(1024 * frame.shape[0] / frame.shape[1])), interpolation=cv2.INTER_AREA)
         cv2.imwrite(str(out / f"{Path(name).stem}-detections.png"), small)
     summary = {**r, "accept_timeouts": args.accept_timeouts, "max_steps": args.max_steps, "start_rings": args.start_rings,
-               "retry_timeouts": args.retry_timeouts, "lens": args.lens, "fov": args.fov, "height": args.height,
-               "size": args.size, "rounds": args.rounds,
+               "retry_timeouts": args.retry_timeouts, "mirror": args.mirror, "lens": args.lens, "fov": args.fov,
+               "height": args.height, "size": args.size, "rounds": args.rounds,
                "checkpoint": args.checkpoint, "refiner": metrics.get("refiner")}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary

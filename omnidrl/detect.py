@@ -125,6 +125,7 @@ class Detection:
     score: float
     outline: np.ndarray = field(repr=False)  # (L, 2) pixels, the closed distorted outline
     search_round: int = 0  # the round (of inhibition of return) that found it
+    runs: int = 1  # the proposals of its round merged into it, its own included (runs that ended on this person)
 
     @property
     def position(self) -> tuple[float, float]:
@@ -149,6 +150,7 @@ class Detection:
         return {
             "x": round(x, 4), "y": round(y, 4), "rho": round(rho, 4), "beta": round(beta, 5), "z": round(z, 4),
             "width": round(w, 4), "height": round(h, 4), "score": round(self.score, 5), "round": self.search_round,
+            "runs": self.runs,
             "outline": np.round(outline, 2).tolist(), "rbox": [round(v, 2) for v in enclosing_rbox(outline)],
         }
 
@@ -189,6 +191,9 @@ class Detector:
         retry_timeouts: a run that ran out of steps without a trigger is refined (needs a
             ``refiner``) and searched again from its refined box, with the same step limit; a
             trigger there proposes its box (:func:`omnidrl.evaluation.evaluate`'s rule).
+        mirror_scores: every classifier score (of the starts and of the proposals) is the mean
+            of the crop's and of its mirror image's (the crop's columns reversed), at twice the
+            classifier's passes; the agents' classifiers learn from mirrored crops too.
         crop_backend: how crops are resampled (see :func:`~omnidrl.envs.base.sample_grid`):
             ``"auto"``: ``DETECT_CROP_BACKEND`` (OpenCV) on the CPU, the agent's own elsewhere;
             or ``"opencv"``, ``"kornia"``, ``"torch"``.
@@ -214,6 +219,7 @@ class Detector:
         device: str | torch.device = "cpu",
         accept_timeouts: float | None = None,
         retry_timeouts: bool = False,
+        mirror_scores: bool = False,
     ) -> None:
         if int(rounds) != rounds or rounds < 1:
             raise ValueError(f"rounds must be an integer >= 1, got {rounds!r}")
@@ -244,6 +250,7 @@ class Detector:
         self.refiner = refiner
         self.accept_timeouts = None if accept_timeouts is None else float(accept_timeouts)
         self.retry_timeouts = bool(retry_timeouts)
+        self.mirror_scores = bool(mirror_scores)
         self.device = torch.device(device)
         if crop_backend == "auto":
             crop_backend = DETECT_CROP_BACKEND if self.device.type == "cpu" else self.env_options.get("crop_backend", "kornia")
@@ -340,7 +347,7 @@ class Detector:
 
     def _refine(self, env, boxes: Tensor, images: Tensor) -> Tensor:
         """``boxes`` (n, D) of frames ``images`` (n,) through the refiner, its passes counted in :attr:`net_evals`."""
-        self.net_evals += boxes.shape[0] * self.refiner.iterations
+        self.net_evals += boxes.shape[0] * getattr(self.refiner, "passes", self.refiner.iterations)
         return self.refiner.refine(env, boxes.to(env.device), images.to(env.device), images=env.crop_images()).cpu()
 
     def _start_scores(self, env: OmniDetectionEnv, images: Tensor) -> Tensor:
@@ -350,13 +357,23 @@ class Detector:
         if self.scorer is None:
             return torch.zeros(images.numel(), k)
         td = TensorDict({"pixels": env.start_pixels(images)}, batch_size=[images.numel() * k], device=env.device)
-        return self.scorer(td).reshape(images.numel(), k).float().cpu()
+        return self._scorer(td).reshape(images.numel(), k).float().cpu()
+
+    def _scorer(self, td: TensorDictBase) -> Tensor:
+        """The classifier's P(pedestrian) of crops ``td["pixels"]`` (averaged with their mirror images' when
+        :attr:`mirror_scores`)."""
+        score = self.scorer(td).reshape(-1).float()
+        if self.mirror_scores:
+            flipped = td.clone(False)
+            flipped["pixels"] = td["pixels"].flip(-1)
+            score = (score + self.scorer(flipped).reshape(-1).float()) / 2
+        return score
 
     def _proposal_scores(self, env: OmniDetectionEnv, boxes: Tensor, images: Tensor, confidence: Tensor) -> Tensor:
         if self.scorer is None:
             return torch.sigmoid(confidence.nan_to_num(0.0))
-        self.net_evals += boxes.shape[0]
-        return box_scores(env, self.scorer, boxes, images, chunk=max(boxes.shape[0], 1))  # one call, as ever
+        self.net_evals += boxes.shape[0] * (2 if self.mirror_scores else 1)
+        return box_scores(env, self._scorer, boxes, images, chunk=max(boxes.shape[0], 1))  # one call, as ever
 
     def _overlaps(self, boxes: Tensor, rects: Tensor, images: Tensor, order: Tensor, kept_boxes: list[list[Tensor]],
                   kept_rects: list[list[Tensor]]) -> dict[int, list[tuple[int, float]]]:
@@ -412,7 +429,7 @@ class Detector:
             live = active.nonzero().flatten()
             scores = self._start_scores(env, live)
             if self.scorer is not None:
-                self.net_evals += live.numel() * env.num_starts
+                self.net_evals += live.numel() * env.num_starts * (2 if self.mirror_scores else 1)
             pairs = self._pairs(scores, first_round=r == 0)
             if pairs.numel() == 0:
                 break
@@ -440,19 +457,23 @@ class Detector:
             rects = torch.cat((outlines.amin(1) - 2.0, outlines.amax(1) + 2.0), -1)  # (n, 4) u0, v0, u1, v1
             order = torch.argsort(-score, stable=True)
             overlaps = self._overlaps(boxes.to(torch.float64), rects, images, order, kept_boxes, kept_rects)
-            kept_now: set[int] = set()
+            kept_now: dict[int, Detection] = {}
             for i in order.tolist():
                 s = float(score[i])
                 if s < self.min_score:
                     continue
                 img, box = int(images[i]), boxes[i].to(torch.float64)
-                if any(iou > self.merge_iou for j, iou in overlaps.get(i, ()) if j < 0 or j in kept_now):
-                    continue  # a duplicate of a detection kept before (j < 0: an earlier round's)
-                kept_now.add(i)
+                dup = [(iou, j) for j, iou in overlaps.get(i, ()) if (j < 0 or j in kept_now) and iou > self.merge_iou]
+                if dup:  # a duplicate of a detection kept before (j < 0: an earlier round's)
+                    j = max(dup)[1]
+                    if j >= 0:  # the detection kept this round it overlaps most: one more run ended there
+                        kept_now[j].runs += 1
+                    continue
+                outline = outlines[i].numpy()
+                kept_now[i] = Detection(tuple(float(v) for v in box), s, np.concatenate((outline, outline[:1])), r)
                 kept_boxes[img].append(box)
                 kept_rects[img].append(rects[i])
-                outline = outlines[i].numpy()
-                found[img].append(Detection(tuple(float(v) for v in box), s, np.concatenate((outline, outline[:1])), r))
+                found[img].append(kept_now[i])
                 active[img] |= s >= self.continue_score  # someone new
                 if r + 1 < self.rounds:  # inhibition of return: the next round does not see this person
                     env.black_out(img, box_mask_windowed(self._iou_camera, box))

@@ -78,11 +78,12 @@ def companion_refiner(checkpoint: str | os.PathLike) -> Path | None:
 
 
 def load_refiner(choice: str | os.PathLike | None, checkpoint: str | os.PathLike | None = None, *, device="cpu",
-                 iterations: int | None = None):
+                 iterations: int | None = None, mirror: bool = False):
     """The :class:`~omnidrl.refine.Refiner` a ``--refiner`` value names: ``"auto"`` the shipped refiner going with
     the agent ``checkpoint`` (a file or a shipped agent's name; :func:`companion_refiner`: None for a user's own
     agent), ``"none"`` or None no refiner, else a refiner file or a shipped refiner's name
-    (:func:`resolve_checkpoint`). ``iterations``: the refiner's own setting unless given. A missing file is a
+    (:func:`resolve_checkpoint`). ``iterations``: the refiner's own setting unless given; ``mirror``: see
+    :class:`~omnidrl.refine.Refiner`. A missing file is a
     :class:`FileNotFoundError`, a bad one a ``ValueError`` naming it; so is ``"auto"`` without a checkpoint."""
     from .refine import Refiner
 
@@ -94,7 +95,7 @@ def load_refiner(choice: str | os.PathLike | None, checkpoint: str | os.PathLike
         path = companion_refiner(resolve_checkpoint(checkpoint))
     else:
         path = resolve_checkpoint(choice)
-    return None if path is None else Refiner.load(path, iterations=iterations, device=device)
+    return None if path is None else Refiner.load(path, iterations=iterations, mirror=mirror, device=device)
 
 
 def export_agent(checkpoint: str | os.PathLike, out: str | os.PathLike, *, overwrite: bool = False,

@@ -261,14 +261,37 @@ def train_refiner(net: BoxRefiner, samples: TensorDict, *, updates: int = 3000, 
 
 
 class Refiner:
-    """A trained :class:`BoxRefiner` applied to detections (``iterations`` times in a row)."""
+    """A trained :class:`BoxRefiner` applied to detections (``iterations`` times in a row).
 
-    def __init__(self, net: BoxRefiner, iterations: int = 1) -> None:
+    ``mirror``: each refinement averages the offsets of the crop and of its mirror image (the
+    crop's columns reversed, sin β negated, the azimuth offset read back negated, as the
+    refiner was trained on: :func:`mirror`), at twice the network's passes (:attr:`passes`).
+    """
+
+    def __init__(self, net: BoxRefiner, iterations: int = 1, mirror: bool = False) -> None:
         if iterations < 1:
             raise ValueError(f"iterations must be >= 1, got {iterations}")
         self.net = net.eval()
         self.iterations = int(iterations)
+        self.mirror = bool(mirror)
         self.path: Path | None = None  # the file it was loaded from (load)
+
+    @property
+    def passes(self) -> int:
+        """Network passes per refined box."""
+        return self.iterations * (2 if self.mirror else 1)
+
+    def offsets(self, pixels: Tensor, features: Tensor) -> Tensor:
+        """The network's offsets (n, 4) of crops ``pixels`` and :func:`box_features` ``features`` (averaged with
+        those of the mirrored crops when :attr:`mirror`)."""
+        out = self.net(pixels, features)
+        if self.mirror:
+            flipped = features.clone()
+            flipped[:, 2] = -flipped[:, 2]
+            back = self.net(pixels.flip(-1), flipped)
+            back[:, 1] = -back[:, 1]
+            out = (out + back) / 2
+        return out
 
     @torch.no_grad()
     def refine(self, env, box: Tensor, image_idx: Tensor, images: Tensor | None = None, chunk: int = 256) -> Tensor:
@@ -285,7 +308,7 @@ class Refiner:
             for s in range(0, box.shape[0], chunk):
                 b, i = out[s : s + chunk], image_idx[s : s + chunk]
                 pixels = crop_boxes(env, b, i, self.net.crop_size, self.net.crop_context, images)
-                offsets = self.net(pixels.to(device), box_features(b).to(device)).to(b)
+                offsets = self.offsets(pixels.to(device), box_features(b).to(device)).to(b)
                 out[s : s + chunk] = decode_offsets(b, offsets)
         return out
 
@@ -313,8 +336,9 @@ class Refiner:
         save_checkpoint(path, network=self.net, config={"refiner": {"iterations": self.iterations}}, run=run)
 
     @classmethod
-    def load(cls, path: str | os.PathLike, *, iterations: int | None = None, device="cpu") -> "Refiner":
-        """A refiner from a checkpoint :meth:`save` wrote (read weights-only)."""
+    def load(cls, path: str | os.PathLike, *, iterations: int | None = None, mirror: bool = False,
+             device="cpu") -> "Refiner":
+        """A refiner from a checkpoint :meth:`save` wrote (read weights-only); ``mirror``: see the class."""
         state = load_checkpoint(path)
         spec = state["network"]
         if not str(spec.get("class", "")).endswith(":BoxRefiner"):
@@ -323,6 +347,6 @@ class Refiner:
         net = build_network(spec, str(path))
         net.load_state_dict(spec["state_dict"])
         stored = (state.get("config") or {}).get("refiner", {}).get("iterations", 1)
-        refiner = cls(net.to(device), iterations=iterations or stored)
+        refiner = cls(net.to(device), iterations=iterations or stored, mirror=mirror)
         refiner.path = Path(path)
         return refiner

@@ -29,8 +29,8 @@ from tqdm.auto import tqdm
 
 from omnidrl.camera import CalibrationError
 from omnidrl.cli import user_errors
-from omnidrl.detect import (DETECT_BATCH, DETECT_MAX_STEPS, Detector, FrameError, coco_results, draw_detections, read_frames,
-                            resolve_device, set_threads)
+from omnidrl.detect import (DETECT_BATCH, DETECT_MAX_STEPS, Detector, FrameError, coco_results, draw_detections,
+                            read_frames, resolve_device, set_threads)
 from omnidrl.evaluation import multi_person_metrics
 from omnidrl.geometry import box_iou
 from omnidrl.logging import RerunLogger, detection_blueprint
@@ -85,6 +85,9 @@ def parse_args(argv) -> argparse.Namespace:
     p.add_argument("--retry-timeouts", action="store_true",
                    help="a run that ran out of steps without triggering is refined (needs a refiner) and searched again "
                         "from its refined box; a trigger there proposes its box")
+    p.add_argument("--mirror", action="store_true",
+                   help="test-time mirroring: every refinement and every classifier score is the mean of the crop's and of "
+                        "its mirror image's (twice those networks' passes)")
     p.add_argument("--device", default="cpu", help="cpu, cuda, ... or auto (CUDA when available)")
     p.add_argument("--save-images", action="store_true", help="also write every frame with its detections to <out>/frames/")
     p.add_argument("--save-video", action="store_true", help="also write the frames with their detections as <out>/detections.mp4")
@@ -188,14 +191,14 @@ def main(argv=None) -> dict:
         if args.rbox_annotations:
             rboxes = {Path(a.file_name).name: a for a in load_rbox_annotations(args.rbox_annotations)}
         with user_errors("--refiner: "):
-            refiner = load_refiner(args.refiner, checkpoint, device=args.device)
+            refiner = load_refiner(args.refiner, checkpoint, device=args.device, mirror=args.mirror)
         search_cameras = [c.scaled(args.scale) if args.scale != 1 else c for c in cameras]
         # one detector per camera (a dataset may have a calibration per image), all with the checkpoint's agent
         detectors = [Detector.from_checkpoint(checkpoint, c, device=args.device, rounds=args.rounds, max_steps=args.max_steps,
                                               merge_iou=args.merge_iou, select_threshold=args.select_threshold, continue_score=args.continue_score,
                                               min_score=args.min_score, refiner=refiner, start_rings=args.start_rings,
                                               crop_backend=args.crop_backend, accept_timeouts=args.accept_timeouts,
-                                              retry_timeouts=args.retry_timeouts)
+                                              retry_timeouts=args.retry_timeouts, mirror_scores=args.mirror)
                      for c in search_cameras]
     except (FileNotFoundError, ValueError, CalibrationError) as exc:  # (CheckpointError is a ValueError)
         sys.exit(f"error: {exc}")
@@ -288,7 +291,7 @@ def main(argv=None) -> dict:
                "start_rings": list(detectors[0].env_options["start_rho"]), "input": args.input or f"{args.data}:{args.split}", "device": args.device,
                "batch": args.batch, "rounds": args.rounds, "max_steps": detectors[0].env_options.get("max_steps"),
                "merge_iou": args.merge_iou, "select_threshold": args.select_threshold, "continue_score": args.continue_score,
-               "crop_backend": detectors[0].crop_backend}
+               "crop_backend": detectors[0].crop_backend, "mirror": args.mirror}
     if truth is not None and done:
         scored = multi_person_metrics(results, scored_truth, result_iou, iou_threshold=0.5)
         metrics.update(scored)

@@ -52,6 +52,8 @@ def main(argv=None) -> dict:
     p.add_argument("--refiner", default=None, help="a box refiner (recipes/refine_boxes.py's refiner.pt, or the name of a "
                    "shipped one; 'auto': the one shipped with a shipped agent) that corrects every detection's world box before it is scored")
     p.add_argument("--refine-iterations", type=int, default=None, help="refinements in a row (default: the refiner's own)")
+    p.add_argument("--refine-mirror", action="store_true",
+                   help="each refinement the mean of the crop's and of its mirror image's (twice the refiner's passes)")
     p.add_argument("--accept-timeouts", type=float, default=None, metavar="P",
                    help="beyond the paper's protocol: a run that ran out of steps is refined (with --refiner), and its box is "
                         "the detection when the agent's classifier gives its crop P(pedestrian) >= P (multi-task agents)")
@@ -63,6 +65,8 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     if args.refine_iterations is not None and args.refine_iterations < 1:
         p.error("--refine-iterations must be >= 1")
+    if args.refine_mirror and not args.refiner:
+        p.error("--refine-mirror mirrors the refiner's crops: it needs --refiner")
     if args.accept_timeouts is not None and not 0.0 <= args.accept_timeouts <= 1.0:
         p.error(f"--accept-timeouts must be a probability in [0, 1], got {args.accept_timeouts}")
     if args.accept_timeouts is not None and not args.checkpoint:
@@ -74,7 +78,8 @@ def main(argv=None) -> dict:
     refiner = None
     if args.refiner:  # read first: a wrong file fails before the data is loaded
         with user_errors("--refiner: "):
-            refiner = load_refiner(args.refiner, args.checkpoint, iterations=args.refine_iterations, device=args.device)
+            refiner = load_refiner(args.refiner, args.checkpoint, iterations=args.refine_iterations,
+                                   mirror=args.refine_mirror, device=args.device)
 
     state = None
     if args.checkpoint:
@@ -155,7 +160,7 @@ def main(argv=None) -> dict:
     write_json(out / ("metrics.json" if state is None else "eval_metrics.json"),
                {"method": name, "data": data, "split": args.split, "min_people": args.min_people, "overrides": overrides,
                 "refiner": args.refiner, "accept_timeouts": args.accept_timeouts,
-                "retry_timeouts": args.retry_timeouts, **metrics})
+                "retry_timeouts": args.retry_timeouts, "refine_mirror": args.refine_mirror, **metrics})
     print(format_paper_table({name: metrics}))
     extra = {k: round(metrics[k], 4) for k in ("rmse_rho", "rmse_beta", "std_rho", "std_beta", "detections_per_s") if k in metrics}
     print(extra)

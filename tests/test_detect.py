@@ -132,6 +132,30 @@ def red_share(td):
     return ((px[:, 0] > 0.6 * scale) & (px[:, 1] < 0.4 * scale)).float().mean((1, 2))
 
 
+
+def left_half_red(td):
+    """:func:`red_share` of the crops' left halves only: its mean over a crop and its mirror image is red_share."""
+    px = td["pixels"]
+    return red_share({"pixels": px[..., : px.shape[-1] // 2]})
+
+
+def test_detector_mirrored_scores(cam):
+    """With ``mirror_scores`` every score is the mean over the crop and its mirror image: a classifier of the left
+    half then scores as one of the whole crop does, at twice the classifier's passes."""
+    frames = torch.stack([painted(cam, PEOPLE[:2])])
+    opts = dict(env_options={"crop_size": 16}, select_threshold=0.0, merge_iou=1.0, rounds=1, num_envs=6)
+    whole = Detector(cam, TriggerAtOnce(q=2.0), red_share, **opts)
+    mirrored = Detector(cam, TriggerAtOnce(q=2.0), left_half_red, mirror_scores=True, **opts)
+    half = Detector(cam, TriggerAtOnce(q=2.0), left_half_red, **opts)
+    (a,), (b,), (c,) = whole.detect(frames), mirrored.detect(frames), half.detect(frames)
+    assert len(a) == len(b) == len(c) == 6  # every start triggers, none merged
+    assert [d.box for d in b] == [d.box for d in a]
+    assert [d.score for d in b] == pytest.approx([d.score for d in a], abs=1e-6)
+    assert max(d.score for d in a) > 0.05  # crops on the people score ...
+    assert max(abs(x.score - y.score) for x, y in zip(sorted(a, key=lambda d: d.box), sorted(c, key=lambda d: d.box))) > 1e-3
+    # ... and the left half alone scores otherwise; the mirror doubles the six starts' and six proposals' passes
+    assert mirrored.net_evals == whole.net_evals + 6 + 6
+
 def test_detector_accepting_time_outs(cam, never_trigger):
     """Runs that never trigger propose nothing, unless time-outs are accepted: then every run's last box is a
     proposal, kept when it scores at least the bar, and scored as any proposal is."""
@@ -200,6 +224,17 @@ def test_detector_searching_time_outs_again(cam):
     with pytest.raises(ValueError, match="choose one"):
         Detector(cam, TriggerOnTheFirstPerson(), red_share, refiner=refiner, retry_timeouts=True, accept_timeouts=0.5)
 
+
+
+def test_detector_counts_the_runs_merged_into_a_detection(cam):
+    """Every run triggers at its start and the refiner puts every box on the first person: six proposals of one box,
+    one detection that the six runs ended on (its own proposal and five duplicates); apart, each start its own."""
+    frames = torch.stack([painted(cam, PEOPLE[:1])])
+    opts = dict(env_options={"crop_size": 16}, select_threshold=0.0, rounds=1, num_envs=6)
+    (snapped,) = Detector(cam, TriggerAtOnce(q=2.0), red_share, refiner=SnapToTheFirstPerson(), **opts).detect(frames)
+    assert len(snapped) == 1 and snapped[0].runs == 6 and snapped[0].to_json()["runs"] == 6
+    (apart,) = Detector(cam, TriggerAtOnce(q=2.0), red_share, **opts).detect(frames)
+    assert len(apart) == 6 and all(d.runs == 1 for d in apart)
 
 class ShiftOutwards:
     """A stand-in refiner: every box 10 % further from the axis and 0.05 rad turned, recording what it was given."""

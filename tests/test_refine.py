@@ -88,6 +88,27 @@ def test_mirroring_negates_the_azimuth_offset():
     assert torch.equal(mirror(m)["pixels"], td["pixels"])
 
 
+
+def test_mirrored_refinement_is_the_mean_of_both_views_and_mirror_symmetric():
+    """With ``mirror`` the offsets are the mean of the crop's and of its mirror image's (the azimuth offset read back
+    negated), so mirroring the input mirrors the answer exactly, which the network alone does not."""
+    torch.manual_seed(3)
+    net = BoxRefiner(36, 0.25, hidden=16)
+    torch.nn.init.normal_(net.head[-1].weight, std=0.1)
+    pixels = torch.randint(0, 256, (5, 3, 36, 36), dtype=torch.uint8)
+    features = torch.randn(5, 5)
+    flipped = features.clone()
+    flipped[:, 2] = -flipped[:, 2]
+    sign = torch.tensor([1.0, -1.0, 1.0, 1.0])
+    with torch.no_grad():
+        plain, back = net(pixels, features), net(pixels.flip(-1), flipped) * sign
+        both = Refiner(net, mirror=True)
+        torch.testing.assert_close(both.offsets(pixels, features), (plain + back) / 2)
+        torch.testing.assert_close(both.offsets(pixels.flip(-1), flipped), both.offsets(pixels, features) * sign)
+        assert not torch.allclose(plain, back, atol=1e-3)  # the network alone is not symmetric
+        torch.testing.assert_close(Refiner(net).offsets(pixels, features), plain)
+    assert Refiner(net, iterations=2, mirror=True).passes == 4 and Refiner(net, iterations=2).passes == 2
+
 # ---------------------------------------------------------------------- crops and samples
 def test_crop_overrides_match_an_env_built_with_them(cam):
     people = random_people(3, 1)
@@ -182,6 +203,7 @@ def test_refiner_file_round_trip(cam, tmp_path):
     env = painted_env(cam, random_people(2, 4))
     box = torch.tensor(random_people(2, 4))
     torch.testing.assert_close(loaded.refine(env, box, torch.arange(2)), Refiner(net, 2).refine(env, box, torch.arange(2)))
+    assert not loaded.mirror and Refiner.load(path, mirror=True).mirror
 
 
 def test_refiner_refuses_bad_input(cam, tmp_path):
@@ -244,6 +266,8 @@ def test_the_refine_recipe_and_evaluate_with_its_refiner(tmp_path, write_tiny_da
                   "--no-record", "--out", str(out)])
     saved = json.loads((out / "metrics.json").read_text())
     assert saved["method"].endswith("+ refiner") and saved["correct_pct"] == m["correct_pct"]
+    assert saved["refine_mirror"] is False
+    plain = m
     with pytest.raises(SystemExit, match="--refiner: checkpoint not found"):
         evaluate(["--policy", "oracle", "--preset", "smoke", "--data", data, "--refiner", str(tmp_path / "absent.pt"),
                   "--no-record", "--out", str(out)])
@@ -253,11 +277,17 @@ def test_the_refine_recipe_and_evaluate_with_its_refiner(tmp_path, write_tiny_da
     saved = json.loads((out / "metrics.json").read_text())
     assert saved["method"].endswith("(time-outs searched again)") and saved["retry_timeouts"] is True
     assert 0 <= saved["accepted_detections"] <= saved["detections"] and 0 < m["avg_steps"] <= 2 * 2 * 6
+    # the refiner mirrored: recorded, and the same search (the oracle's runs do not depend on the refiner)
+    mirrored = evaluate(["--policy", "oracle", "--preset", "smoke", "--data", data, "--refiner",
+                         str(tmp_path / "ref" / "refiner.pt"), "--refine-mirror", "--no-record", "--out", str(out)])
+    assert json.loads((out / "metrics.json").read_text())["refine_mirror"] is True
+    assert mirrored["avg_steps"] == plain["avg_steps"]
     # accepting time-outs needs an agent's classifier, and a probability; a second search needs a refiner
     ref = ["--refiner", str(tmp_path / "ref" / "refiner.pt")]
     for extra, message in ((["--policy", "oracle", "--accept-timeouts", "0.5"], "needs --checkpoint"),
                            (["--checkpoint", "catadioptric", "--accept-timeouts", "1.5"], "probability in [0, 1]"),
                            (["--policy", "oracle", "--retry-timeouts"], "it needs --refiner"),
+                           (["--policy", "oracle", "--refine-mirror"], "it needs --refiner"),
                            (["--checkpoint", "catadioptric", *ref, "--retry-timeouts", "--accept-timeouts", "0.5"], "choose one")):
         with pytest.raises(SystemExit):
             evaluate([*extra, "--data", data, "--no-record", "--out", str(out)])
