@@ -292,6 +292,7 @@ class Trainer:
         collector: ``"multiprocess"`` (the above) or ``"ray"``: TorchRL's ``RayCollector``, one
             remote collector per worker (any ``workers`` >= 1) on the Ray cluster that
             ``$RAY_ADDRESS`` names, or on a local one started for the run (README, "A cluster").
+        final_images: the final evaluation on the first N test images (0: the whole test split).
     """
 
     env: BoxSearchEnv
@@ -311,12 +312,15 @@ class Trainer:
     device: str = "cpu"
     progress: bool = True
     name: str = "train"
+    final_images: int = 0
 
     def __post_init__(self) -> None:
         from .envs.oracle import GreedyIoUPolicy
 
         if self.collector not in COLLECTORS:
             raise ValueError(f"collector must be one of {COLLECTORS}, got {self.collector!r}")
+        if isinstance(self.final_images, bool) or int(self.final_images) != self.final_images or self.final_images < 0:
+            raise ValueError(f"final_images must be an integer >= 0, got {self.final_images!r}")
         if self.collector == "ray":  # before anything runs: a missing Ray is a one-line error, not one at collection
             try:
                 import ray  # noqa: F401
@@ -486,7 +490,7 @@ class Trainer:
         bar.close()
         self.save()
         train_seconds = self.elapsed()
-        metrics = self.evaluator(0)
+        metrics = self.evaluator(self.final_images)
         # throughput of this session's loop: frames per second spent waiting for the collector, updates per second
         # spent updating (the rest: storing, logging, periodic evaluations and checkpoints)
         metrics.update(train_seconds=train_seconds, wall_seconds=self.elapsed(), updates=self.updates,

@@ -76,7 +76,7 @@ def main(argv=None) -> dict:
     evaluator = Evaluator(test_set, cfg, agent, kind=kind, device=args.device, seed=args.seed, unwarper=unwarper, progress=show)
     with user_errors():
         trainer = Trainer(env, policy, agent, buffer, learner, cfg, evaluator, folder, run,
-                          schedules={"exploration": exploration, "guided": guided},
+                          final_images=args.eval_images, schedules={"exploration": exploration, "guided": guided},
                           demonstrations=GreedyIoUPolicy(env, trigger_iou=cfg.expert.expert_trigger_iou or None),
                           env_factory=EnvFactory(args.data, "train", cfg, kind=kind, device=args.device, seed=args.seed,
                                                  oracle_labels=oracle_aids),

@@ -96,7 +96,7 @@ def main(argv=None, *, recipe: str = "multitask_ddqn", make_network=make_network
     evaluator = Evaluator(test_set, cfg, agent, device=args.device, seed=args.seed, progress=show)
     with user_errors():
         trainer = Trainer(env, policy, agent, buffer, learner, cfg, evaluator, folder, run,
-                          schedules={"exploration": exploration, "guided": guided},
+                          final_images=args.eval_images, schedules={"exploration": exploration, "guided": guided},
                           demonstrations=GreedyIoUPolicy(env, trigger_iou=cfg.expert.expert_trigger_iou or None),
                           env_factory=EnvFactory(args.data, "train", cfg, device=args.device, seed=args.seed,
                                                  oracle_labels=oracle_aids),

@@ -78,6 +78,9 @@ def runs(tmp_path_factory, write_tiny_dataset):
     r.start("multitask", "multitask_ddqn.py", *smoke, "--frames", 48, "--out", base / "multitask", *OVERRIDES)
     r.start("ddqn", "ddqn.py", *smoke, "--frames", 16, "--out", base / "ddqn", "--set", "n_steps=3", background=True)
     r.start("caicedo", "caicedo.py", *smoke, "--frames", 16, "--out", base / "caicedo", background=True)
+    three_tests = write_tiny_dataset(base / "tiny-3-test", train=1)  # one training image, three test images
+    r.start("eval_images", "ddqn.py", "--preset", "smoke", "--data", three_tests, "--no-progress", "--frames", 16,
+            "--eval-images", 2, "--out", base / "eval_images", background=True)
     r.start("caicedo_unwarp", "caicedo.py", *smoke, "--frames", 16, "--unwarp", "--out", base / "caicedo_unwarp", background=True)
     r.start("oracle", "evaluate.py", "--policy", "oracle", "--preset", "smoke", "--data", data, "--out", base / "oracle", background=True)
     garbage = base / "garbage" / "checkpoint.pt"
@@ -167,6 +170,13 @@ def test_multitask_resume(runs):
     assert [p["frames"] for p in curve] == [48, 96, 96]
     assert all(0 <= p["correct_pct"] <= 100 and 0 <= p["avg_iou"] <= 1 for p in curve)
     assert curve[0]["images"] == 1 and curve[-1]["images"] == 1  # the preset's eval_images (2) capped by the 1 test image
+
+
+def test_final_evaluation_on_the_first_test_images(runs):
+    """--eval-images N: the final evaluation runs on the first N of the three test images."""
+    runs.ok("eval_images")
+    metrics = json.loads((runs.base / "eval_images" / "metrics.json").read_text())
+    assert metrics["images"] == 2 and metrics["curve"][-1]["images"] == 2
 
 
 def test_ddqn_smoke(runs):
