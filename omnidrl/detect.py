@@ -361,7 +361,8 @@ class Detector:
 
     def _scorer(self, td: TensorDictBase) -> Tensor:
         """The classifier's P(pedestrian) of crops ``td["pixels"]`` (averaged with their mirror images' when
-        :attr:`mirror_scores`)."""
+        :attr:`mirror_scores`), its passes counted in :attr:`net_evals`."""
+        self.net_evals += td.shape[0] * (2 if self.mirror_scores else 1)
         score = self.scorer(td).reshape(-1).float()
         if self.mirror_scores:
             flipped = td.clone(False)
@@ -372,7 +373,6 @@ class Detector:
     def _proposal_scores(self, env: OmniDetectionEnv, boxes: Tensor, images: Tensor, confidence: Tensor) -> Tensor:
         if self.scorer is None:
             return torch.sigmoid(confidence.nan_to_num(0.0))
-        self.net_evals += boxes.shape[0] * (2 if self.mirror_scores else 1)
         return box_scores(env, self._scorer, boxes, images, chunk=max(boxes.shape[0], 1))  # one call, as ever
 
     def _overlaps(self, boxes: Tensor, rects: Tensor, images: Tensor, order: Tensor, kept_boxes: list[list[Tensor]],
@@ -428,8 +428,6 @@ class Detector:
         for r in range(self.rounds):
             live = active.nonzero().flatten()
             scores = self._start_scores(env, live)
-            if self.scorer is not None:
-                self.net_evals += live.numel() * env.num_starts * (2 if self.mirror_scores else 1)
             pairs = self._pairs(scores, first_round=r == 0)
             if pairs.numel() == 0:
                 break

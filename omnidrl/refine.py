@@ -215,17 +215,27 @@ def make_refine_samples(env, count: int, settings: RefineSettings = RefineSettin
     return torch.cat(parts)
 
 
+def _mirrored_features(features: Tensor) -> Tensor:
+    """:func:`box_features` (n, 5) of the boxes mirrored left to right: sin β → −sin β."""
+    out = features.clone()
+    out[:, 2] = -out[:, 2]
+    return out
+
+
+def _mirrored_offsets(offsets: Tensor) -> Tensor:
+    """Offsets (n, 4) mirrored left to right: the azimuth offset negated."""
+    out = offsets.clone()
+    out[:, 1] = -out[:, 1]
+    return out
+
+
 def mirror(td: TensorDict) -> TensorDict:
     """The samples mirrored left to right: the crop's columns reversed, the azimuth offset negated
     (and the box's azimuth mirrored, sin β → −sin β)."""
     out = td.clone()
     out["pixels"] = td["pixels"].flip(-1)
-    off = td["offsets"].clone()
-    off[:, 1] = -off[:, 1]
-    out["offsets"] = off
-    f = td["features"].clone()
-    f[:, 2] = -f[:, 2]
-    out["features"] = f
+    out["offsets"] = _mirrored_offsets(td["offsets"])
+    out["features"] = _mirrored_features(td["features"])
     return out
 
 
@@ -286,11 +296,7 @@ class Refiner:
         those of the mirrored crops when :attr:`mirror`)."""
         out = self.net(pixels, features)
         if self.mirror:
-            flipped = features.clone()
-            flipped[:, 2] = -flipped[:, 2]
-            back = self.net(pixels.flip(-1), flipped)
-            back[:, 1] = -back[:, 1]
-            out = (out + back) / 2
+            out = (out + _mirrored_offsets(self.net(pixels.flip(-1), _mirrored_features(features)))) / 2
         return out
 
     @torch.no_grad()
