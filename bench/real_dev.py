@@ -42,6 +42,8 @@ def main(argv=None) -> dict:
     p.add_argument("--max-steps", type=int, default=None, help="recipes/detect.py's --max-steps (default: its own)")
     p.add_argument("--retry-timeouts", action="store_true", help="recipes/detect.py's --retry-timeouts")
     p.add_argument("--mirror", action="store_true", help="recipes/detect.py's --mirror")
+    p.add_argument("--verifier", default=None, help="recipes/detect.py's --verifier")
+    p.add_argument("--verifier-weight", default="1.0", help="recipes/detect.py's --verifier-weight")
     p.add_argument("--start-rings", nargs="+", default=None, metavar="RHO", help="recipes/detect.py's --start-rings")
     p.add_argument("--draw", type=int, default=3, help="frames to draw with detections and annotations")
     p.add_argument("--out", default=None)
@@ -79,7 +81,8 @@ def main(argv=None) -> dict:
                            *(["--accept-timeouts", str(args.accept_timeouts)] if args.accept_timeouts is not None else []),
                            *(["--max-steps", str(args.max_steps)] if args.max_steps is not None else []),
                            *(["--start-rings", *args.start_rings] if args.start_rings else []),
-                           *(["--retry-timeouts"] if args.retry_timeouts else []), *(["--mirror"] if args.mirror else [])])
+                           *(["--retry-timeouts"] if args.retry_timeouts else []), *(["--mirror"] if args.mirror else []),
+                           *(["--verifier", args.verifier, "--verifier-weight", args.verifier_weight] if args.verifier else [])])
     r = metrics["rbox"]
     print(f"{root.name}: {int(r['images'])} frames, {int(r['people'])} people: precision {r['precision']:.3f}, recall "
           f"{r['recall']:.3f}, AP50 {r['ap50']:.3f}, matched rotated-box IoU {r['matched_iou']:.3f} "
@@ -100,7 +103,8 @@ def main(argv=None) -> dict:
     summary = {**r, "accept_timeouts": args.accept_timeouts, "max_steps": args.max_steps, "start_rings": args.start_rings,
                "retry_timeouts": args.retry_timeouts, "mirror": args.mirror, "lens": args.lens, "fov": args.fov,
                "height": args.height, "size": args.size, "rounds": args.rounds,
-               "checkpoint": args.checkpoint, "refiner": metrics.get("refiner")}
+               "checkpoint": args.checkpoint, "refiner": metrics.get("refiner"), "verifier": metrics.get("verifier"),
+               "verifier_weight": metrics.get("verifier_weight")}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 

@@ -1,4 +1,4 @@
-"""The ``omnidrl`` command: ``omnidrl train|ddqn|caicedo|evaluate|detect|refine|make-dataset|export [options]``.
+"""The ``omnidrl`` command: ``omnidrl train|ddqn|caicedo|evaluate|detect|refine|verify|make-dataset|export [options]``.
 
 Each subcommand runs the recipe of the same job (``recipes/multitask_ddqn.py`` for ``train``, and so
 on) with the options given; ``omnidrl <subcommand> --help`` shows them. The recipes are part of
@@ -21,6 +21,7 @@ COMMANDS = {
     "evaluate": "evaluate.py",
     "detect": "detect.py",
     "refine": "refine_boxes.py",
+    "verify": "verify_boxes.py",
     "make-dataset": "make_dataset.py",
 }
 

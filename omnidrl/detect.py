@@ -14,7 +14,9 @@
    when its score, step 3, is at least P; with ``retry_timeouts``, a run that ran out of steps
    is refined and searched again from there, and a trigger then proposes its box).
 3. **Scores.** A proposal's score is the classifier's P(pedestrian) of the crop of its final
-   box (multi-task agents) or the logistic of the trigger's Q-value (others).
+   box (multi-task agents) or the logistic of the trigger's Q-value (others); with a
+   ``verifier`` (:class:`~omnidrl.verify.Verifier`), the verifier's P(box on a person), or with
+   ``verifier_weight`` w < 1 the weighted geometric mean P_own^(1−w) · P_ver^w with that score.
 4. **Merging.** Proposals of one frame are merged greedily by score: a proposal whose IoU
    (:func:`omnidrl.geometry.box_iou`, the paper's IoU of projected regions) with an
    already kept detection exceeds ``merge_iou`` is a duplicate and dropped.
@@ -194,6 +196,10 @@ class Detector:
         mirror_scores: every classifier score (of the starts and of the proposals) is the mean
             of the crop's and of its mirror image's (the crop's columns reversed), at twice the
             classifier's passes; the agents' classifiers learn from mirrored crops too.
+        verifier: a :class:`~omnidrl.verify.Verifier` that scores every proposal (after the
+            refiner) in place of the classifier; the classifier still selects the starts.
+        verifier_weight: w in [0, 1]: a proposal scores P_own^(1−w) · P_ver^w, P_own the score it
+            has without a verifier (1: the verifier's P alone).
         crop_backend: how crops are resampled (see :func:`~omnidrl.envs.base.sample_grid`):
             ``"auto"``: ``DETECT_CROP_BACKEND`` (OpenCV) on the CPU, the agent's own elsewhere;
             or ``"opencv"``, ``"kornia"``, ``"torch"``.
@@ -220,6 +226,8 @@ class Detector:
         accept_timeouts: float | None = None,
         retry_timeouts: bool = False,
         mirror_scores: bool = False,
+        verifier=None,
+        verifier_weight: float = 1.0,
     ) -> None:
         if int(rounds) != rounds or rounds < 1:
             raise ValueError(f"rounds must be an integer >= 1, got {rounds!r}")
@@ -233,6 +241,8 @@ class Detector:
             raise ValueError("retry_timeouts searches again from a run's refined box: it needs a refiner")
         if retry_timeouts and accept_timeouts is not None:
             raise ValueError("accept_timeouts and retry_timeouts are two rules for the same runs: choose one")
+        if not (isinstance(verifier_weight, (int, float)) and 0.0 <= verifier_weight <= 1.0):
+            raise ValueError(f"verifier_weight must be a number in [0, 1], got {verifier_weight!r}")
         if num_envs is not None and (int(num_envs) != num_envs or num_envs < 1):
             raise ValueError(f"num_envs must be a positive integer or None, got {num_envs!r}")
         self.camera = camera
@@ -251,6 +261,8 @@ class Detector:
         self.accept_timeouts = None if accept_timeouts is None else float(accept_timeouts)
         self.retry_timeouts = bool(retry_timeouts)
         self.mirror_scores = bool(mirror_scores)
+        self.verifier = verifier
+        self.verifier_weight = float(verifier_weight)
         self.device = torch.device(device)
         if crop_backend == "auto":
             crop_backend = DETECT_CROP_BACKEND if self.device.type == "cpu" else self.env_options.get("crop_backend", "kornia")
@@ -371,9 +383,18 @@ class Detector:
         return score
 
     def _proposal_scores(self, env: OmniDetectionEnv, boxes: Tensor, images: Tensor, confidence: Tensor) -> Tensor:
-        if self.scorer is None:
-            return torch.sigmoid(confidence.nan_to_num(0.0))
-        return box_scores(env, self._scorer, boxes, images, chunk=max(boxes.shape[0], 1))  # one call, as ever
+        w = self.verifier_weight if self.verifier is not None else 0.0
+        if w < 1.0:
+            if self.scorer is None:
+                own = torch.sigmoid(confidence.nan_to_num(0.0))
+            else:
+                own = box_scores(env, self._scorer, boxes, images, chunk=max(boxes.shape[0], 1))  # one call, as ever
+            if w == 0.0:
+                return own
+        self.net_evals += boxes.shape[0] * self.verifier.passes
+        verified = self.verifier.score(env, boxes.to(env.device), images.to(env.device), images=env.crop_images(),
+                                       chunk=max(boxes.shape[0], 1))
+        return verified if w == 1.0 else own.clamp_min(1e-12) ** (1 - w) * verified.clamp_min(1e-12) ** w
 
     def _overlaps(self, boxes: Tensor, rects: Tensor, images: Tensor, order: Tensor, kept_boxes: list[list[Tensor]],
                   kept_rects: list[list[Tensor]]) -> dict[int, list[tuple[int, float]]]:

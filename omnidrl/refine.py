@@ -38,7 +38,7 @@ from .envs.base import as_pixels
 from .geometry import box_corners
 
 __all__ = ["BoxRefiner", "Refiner", "encode_offsets", "decode_offsets", "perturb_boxes", "make_refine_samples",
-           "train_refiner", "RefineSettings"]
+           "draw_samples", "fit_samples", "train_refiner", "RefineSettings"]
 
 RHO_BOUNDS = (0.3, 8.0)
 W_BOUNDS = (0.15, 3.0)
@@ -168,6 +168,34 @@ def crop_boxes(env, box: Tensor, image_idx: Tensor, size: int, context: float, i
     return as_pixels(crops)
 
 
+def draw_samples(env, count: int, draw, *, seed: int = 0, batch: int = 64, augment=None, progress: bool = False,
+                 what: str = "box refiner", failure: str = "boxes") -> TensorDict:
+    """``count`` training samples drawn in batches: ``draw(people, generator, room)`` returns a TensorDict
+    of at most ``room`` samples (or None when none of its batch is kept), ``people`` (K, 2) the (image,
+    person) rows of ``env``'s valid people; ``augment`` is applied to each part once. The loop of
+    :func:`make_refine_samples` and :func:`omnidrl.verify.make_verify_samples` (``what`` names the model
+    in the errors, ``failure`` what could not be drawn)."""
+    if count < 1:
+        raise ValueError(f"count must be >= 1, got {count}")
+    people = env.data_valid.cpu().nonzero()  # (K, 2): image, person
+    if people.shape[0] == 0:
+        raise ValueError(f"the dataset holds no person to train a {what} on")
+    g = torch.Generator().manual_seed(seed)
+    parts, have, tries = [], 0, 0
+    with torch.no_grad(), tqdm(total=count, desc=f"{what.split()[-1]} samples", unit="crop", disable=not progress) as bar:
+        while have < count:
+            tries += 1
+            if tries > 50 * (count // batch + 1):
+                raise RuntimeError(f"could not draw {count} {failure}; drew {have}")
+            part = draw(people, g, count - have)
+            if part is None:
+                continue
+            parts.append(augment(part) if augment is not None else part)
+            have += part.shape[0]
+            bar.update(part.shape[0])
+    return torch.cat(parts)
+
+
 def make_refine_samples(env, count: int, settings: RefineSettings = RefineSettings(), *, crop_size: int = 84,
                         crop_context: float = 0.25, seed: int = 0, batch: int = 64, per_person: int = 4,
                         augment=None, progress: bool = False) -> TensorDict:
@@ -176,43 +204,28 @@ def make_refine_samples(env, count: int, settings: RefineSettings = RefineSettin
     :class:`~omnidrl.envs.OmniDetectionEnv` over a training split), ``per_person`` boxes around
     each person drawn. ``augment`` (e.g. :class:`omnidrl.augment.PhotometricAugment`) is applied
     to each crop once, as it is drawn: a fraction of the cost of augmenting every batch."""
-    if count < 1:
-        raise ValueError(f"count must be >= 1, got {count}")
-    valid = env.data_valid.cpu()
-    people = valid.nonzero()  # (K, 2): image, person
-    if people.shape[0] == 0:
-        raise ValueError("the dataset holds no person to train a box refiner on")
-    g = torch.Generator().manual_seed(seed)
-    parts, have, tries = [], 0, 0
-    with torch.no_grad(), tqdm(total=count, desc="refiner samples", unit="crop", disable=not progress) as bar:
-        while have < count:
-            tries += 1
-            if tries > 50 * (count // batch + 1):
-                raise RuntimeError(f"could not draw {count} boxes overlapping their person by IoU >= {settings.min_iou}; "
-                                   f"drew {have}")
-            # a few boxes around each person drawn: only the batch's images are converted for cropping
-            pick = people[torch.randint(0, people.shape[0], (max(batch // per_person, 1),), generator=g)]
-            pick = pick.repeat_interleave(per_person, 0)
-            img, person = pick[:, 0].to(env.device), pick[:, 1].to(env.device)
-            gt = env.data_boxes[img, person]
-            box = perturb_boxes(gt, settings, g)
-            seen = env._per_camera(img, lambda cam, r: cam.visible_world(box_corners(box if r is None else box[r])).all(-1))
-            iou, _ = env.image_overlap(box, img)
-            iou = torch.where(env.data_valid[img], iou, torch.full_like(iou, -1.0))
-            best, who = iou.max(-1)
-            keep = seen & (who == person) & (best >= settings.min_iou)
-            if not keep.any():
-                continue
-            box, img, gt = box[keep], img[keep], gt[keep]
-            take = min(count - have, box.shape[0])
-            box, img, gt = box[:take], img[:take], gt[:take]
-            part = TensorDict({"pixels": crop_boxes(env, box, img, crop_size, crop_context).cpu(),
-                               "features": box_features(box).cpu(), "offsets": encode_offsets(box, gt).cpu()},
-                              batch_size=[take])
-            parts.append(augment(part) if augment is not None else part)
-            have += take
-            bar.update(take)
-    return torch.cat(parts)
+
+    def draw(people, g, room):
+        # a few boxes around each person drawn: only the batch's images are converted for cropping
+        pick = people[torch.randint(0, people.shape[0], (max(batch // per_person, 1),), generator=g)]
+        pick = pick.repeat_interleave(per_person, 0)
+        img, person = pick[:, 0].to(env.device), pick[:, 1].to(env.device)
+        gt = env.data_boxes[img, person]
+        box = perturb_boxes(gt, settings, g)
+        seen = env._per_camera(img, lambda cam, r: cam.visible_world(box_corners(box if r is None else box[r])).all(-1))
+        iou, _ = env.image_overlap(box, img)
+        iou = torch.where(env.data_valid[img], iou, torch.full_like(iou, -1.0))
+        best, who = iou.max(-1)
+        keep = seen & (who == person) & (best >= settings.min_iou)
+        if not keep.any():
+            return None
+        box, img, gt = box[keep][:room], img[keep][:room], gt[keep][:room]
+        return TensorDict({"pixels": crop_boxes(env, box, img, crop_size, crop_context).cpu(),
+                           "features": box_features(box).cpu(), "offsets": encode_offsets(box, gt).cpu()},
+                          batch_size=[box.shape[0]])
+
+    return draw_samples(env, count, draw, seed=seed, batch=batch, augment=augment, progress=progress,
+                        failure=f"boxes overlapping their person by IoU >= {settings.min_iou}")
 
 
 def _mirrored_features(features: Tensor) -> Tensor:
@@ -239,11 +252,12 @@ def mirror(td: TensorDict) -> TensorDict:
     return out
 
 
-def train_refiner(net: BoxRefiner, samples: TensorDict, *, updates: int = 3000, batch_size: int = 64, lr: float = 1e-3,
-                  augment=None, seed: int = 0, progress: bool = False) -> list[float]:
-    """Fit ``net`` to ``samples`` (:func:`make_refine_samples`) by Huber regression (δ = 0.1) with
-    Adam (its rate cosine-annealed to 0); a random half of every batch is mirrored and
-    ``augment``, if given, applied to every batch. Returns the losses."""
+def fit_samples(net: nn.Module, samples: TensorDict, loss_fn, mirrored, *, updates: int, batch_size: int = 64,
+                lr: float = 1e-3, augment=None, seed: int = 0, progress: bool = False, what: str = "box refiner") -> list[float]:
+    """Fit ``net`` to ``samples`` with Adam (its rate cosine-annealed to 0), minimising ``loss_fn(net, batch)``;
+    a random half of every batch is replaced by ``mirrored(half)`` and ``augment``, if given, applied to
+    every batch. Returns the losses. The loop of :func:`train_refiner` and
+    :func:`omnidrl.verify.train_verifier`."""
     if updates < 1 or batch_size < 1:
         raise ValueError(f"updates and batch_size must be >= 1, got {updates}, {batch_size}")
     g = torch.Generator().manual_seed(seed)
@@ -252,15 +266,15 @@ def train_refiner(net: BoxRefiner, samples: TensorDict, *, updates: int = 3000, 
     losses = []
     net.train()
     n = samples.shape[0]
-    for _ in tqdm(range(updates), desc="training the box refiner", unit="update", disable=not progress):
+    for _ in tqdm(range(updates), desc=f"training the {what}", unit="update", disable=not progress):
         idx = torch.randint(0, n, (min(batch_size, n),), generator=g)
         td = samples[idx]
         flip = torch.rand(td.shape[0], generator=g) < 0.5
         if flip.any():
-            td[flip] = mirror(td[flip])
+            td[flip] = mirrored(td[flip])
         if augment is not None:
             td = augment(td)
-        loss = nn.functional.huber_loss(net(td["pixels"], td["features"]), td["offsets"], delta=0.1)
+        loss = loss_fn(net, td)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -268,6 +282,19 @@ def train_refiner(net: BoxRefiner, samples: TensorDict, *, updates: int = 3000, 
         losses.append(float(loss.detach()))
     net.eval()
     return losses
+
+
+def train_refiner(net: BoxRefiner, samples: TensorDict, *, updates: int = 3000, batch_size: int = 64, lr: float = 1e-3,
+                  augment=None, seed: int = 0, progress: bool = False) -> list[float]:
+    """Fit ``net`` to ``samples`` (:func:`make_refine_samples`) by Huber regression (δ = 0.1) with
+    Adam (its rate cosine-annealed to 0); a random half of every batch is mirrored and
+    ``augment``, if given, applied to every batch. Returns the losses."""
+
+    def huber(net, td):
+        return nn.functional.huber_loss(net(td["pixels"], td["features"]), td["offsets"], delta=0.1)
+
+    return fit_samples(net, samples, huber, mirror, updates=updates, batch_size=batch_size, lr=lr, augment=augment,
+                       seed=seed, progress=progress)
 
 
 class Refiner:

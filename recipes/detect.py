@@ -36,6 +36,7 @@ from omnidrl.geometry import box_iou
 from omnidrl.logging import RerunLogger, detection_blueprint
 from omnidrl.ocam import load_camera
 from omnidrl.pretrained import DEFAULT_AGENT, PRETRAINED, load_refiner, resolve_checkpoint
+from omnidrl.verify import Verifier
 from omnidrl.rbox import load_rbox_annotations, score_against_rboxes
 from omnidrl.run import check_writable_folder
 from omnidrl.io import write_json
@@ -85,6 +86,10 @@ def parse_args(argv) -> argparse.Namespace:
     p.add_argument("--retry-timeouts", action="store_true",
                    help="a run that ran out of steps without triggering is refined (needs a refiner) and searched again "
                         "from its refined box; a trigger there proposes its box")
+    p.add_argument("--verifier", default=None, help="a box verifier (recipes/verify_boxes.py's verifier.pt) scoring every "
+                   "detection (after the refiner) in place of the agent's classifier; the classifier still selects the starts")
+    p.add_argument("--verifier-weight", type=float, default=1.0, metavar="W",
+                   help="with --verifier: a detection scores P_agent^(1-W) * P_verifier^W (1: the verifier's alone)")
     p.add_argument("--mirror", action="store_true",
                    help="test-time mirroring: every refinement and every classifier score is the mean of the crop's and of "
                         "its mirror image's (twice those networks' passes)")
@@ -121,6 +126,10 @@ def parse_args(argv) -> argparse.Namespace:
             p.error(f"--start-rings: distances must lie in (0, 100) metres, got {' '.join(map(str, args.start_rings))}")
     if args.rbox_annotations and not args.input:
         p.error("--rbox-annotations goes with --input (the annotated frames)")
+    if not (0.0 <= args.verifier_weight <= 1.0):
+        p.error(f"--verifier-weight must be in [0, 1], got {args.verifier_weight}")
+    if args.verifier_weight != 1.0 and not args.verifier:
+        p.error("--verifier-weight weighs a verifier's score: it needs --verifier")
     return args
 
 
@@ -192,13 +201,18 @@ def main(argv=None) -> dict:
             rboxes = {Path(a.file_name).name: a for a in load_rbox_annotations(args.rbox_annotations)}
         with user_errors("--refiner: "):
             refiner = load_refiner(args.refiner, checkpoint, device=args.device, mirror=args.mirror)
+        verifier = None
+        if args.verifier:
+            with user_errors("--verifier: "):
+                verifier = Verifier.load(args.verifier, device=args.device, mirror=args.mirror)
         search_cameras = [c.scaled(args.scale) if args.scale != 1 else c for c in cameras]
         # one detector per camera (a dataset may have a calibration per image), all with the checkpoint's agent
         detectors = [Detector.from_checkpoint(checkpoint, c, device=args.device, rounds=args.rounds, max_steps=args.max_steps,
                                               merge_iou=args.merge_iou, select_threshold=args.select_threshold, continue_score=args.continue_score,
                                               min_score=args.min_score, refiner=refiner, start_rings=args.start_rings,
                                               crop_backend=args.crop_backend, accept_timeouts=args.accept_timeouts,
-                                              retry_timeouts=args.retry_timeouts, mirror_scores=args.mirror)
+                                              retry_timeouts=args.retry_timeouts, mirror_scores=args.mirror,
+                                              verifier=verifier, verifier_weight=args.verifier_weight)
                      for c in search_cameras]
     except (FileNotFoundError, ValueError, CalibrationError) as exc:  # (CheckpointError is a ValueError)
         sys.exit(f"error: {exc}")
@@ -291,7 +305,8 @@ def main(argv=None) -> dict:
                "start_rings": list(detectors[0].env_options["start_rho"]), "input": args.input or f"{args.data}:{args.split}", "device": args.device,
                "batch": args.batch, "rounds": args.rounds, "max_steps": detectors[0].env_options.get("max_steps"),
                "merge_iou": args.merge_iou, "select_threshold": args.select_threshold, "continue_score": args.continue_score,
-               "crop_backend": detectors[0].crop_backend, "mirror": args.mirror}
+               "crop_backend": detectors[0].crop_backend, "mirror": args.mirror,
+               "verifier": None if verifier is None else str(verifier.path), "verifier_weight": args.verifier_weight}
     if truth is not None and done:
         scored = multi_person_metrics(results, scored_truth, result_iou, iou_threshold=0.5)
         metrics.update(scored)

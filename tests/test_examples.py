@@ -73,7 +73,7 @@ def test_the_omnidrl_command_runs_the_recipes(tmp_path, write_tiny_dataset):
     run = lambda *args: subprocess.run([sys.executable, "-m", "omnidrl", *map(str, args)], capture_output=True, text=True,  # noqa: E731
                                        cwd=tmp_path, env=env, timeout=TIMEOUT)
     res = run("--help")
-    assert res.returncode == 0 and "train, ddqn, caicedo, evaluate, detect, refine, make-dataset" in res.stdout
+    assert res.returncode == 0 and "train, ddqn, caicedo, evaluate, detect, refine, verify, make-dataset" in res.stdout
     res = run("evaluate", "--policy", "oracle", "--preset", "smoke", "--data", data, "--no-record", "--out", tmp_path / "oracle")
     assert res.returncode == 0, res.stderr[-2000:]
     assert json.loads((tmp_path / "oracle" / "metrics.json").read_text())["correct_pct"] == 100.0
