@@ -53,7 +53,6 @@ class BoxVerifier(BoxRefiner):
     def __init__(self, crop_size: int = 64, crop_context: float = 0.25, hidden: int = 256) -> None:
         super().__init__(crop_size, crop_context, hidden)
         self.head[-1] = nn.Linear(hidden, 1)  # PyTorch's default initialisation: a score, not an identity refinement
-        self.to(memory_format=torch.channels_last)
 
 
 @dataclass(frozen=True)

@@ -91,8 +91,8 @@ def parse_args(argv) -> argparse.Namespace:
     p.add_argument("--verifier-weight", type=float, default=1.0, metavar="W",
                    help="with --verifier: a detection scores P_agent^(1-W) * P_verifier^W (1: the verifier's alone)")
     p.add_argument("--mirror", action="store_true",
-                   help="test-time mirroring: every refinement and every classifier score is the mean of the crop's and of "
-                        "its mirror image's (twice those networks' passes)")
+                   help="test-time mirroring: every refinement and every classifier (and verifier) score is the mean of the "
+                        "crop's and of its mirror image's (twice those networks' passes)")
     p.add_argument("--device", default="cpu", help="cpu, cuda, ... or auto (CUDA when available)")
     p.add_argument("--save-images", action="store_true", help="also write every frame with its detections to <out>/frames/")
     p.add_argument("--save-video", action="store_true", help="also write the frames with their detections as <out>/detections.mp4")

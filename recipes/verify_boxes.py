@@ -1,6 +1,6 @@
 """Train a box verifier: the network that scores whether a detection's world box is on a person (omnidrl.verify).
 
-    python recipes/verify_boxes.py --data synth-ceiling+synth-ceiling-everyday      # ~15 minutes on one core
+    python recipes/verify_boxes.py --data synth-ceiling+synth-ceiling-everyday      # ~25 minutes on one core
     python recipes/verify_boxes.py --data synth-ceiling --agent logs/multitask_ddqn-ceiling-s0/checkpoint.pt
     python recipes/detect.py --checkpoint CKPT --verifier logs/verify_boxes-synth-ceiling-s0/verifier.pt ...
 
@@ -70,6 +70,15 @@ def main(argv=None) -> dict:
 
     # data: boxes around the people and anywhere a person could stand, labelled by their best IoU with anyone
     _, train_set, test_set = load_splits(args.data, show)
+    scorer = None
+    if agent_path is not None:  # read before training, so a bad file costs seconds, not the training
+        with user_errors("--agent: "):
+            state = load_checkpoint(agent_path)
+            agent_env = make_env(test_set, checkpoint_config(state, agent_path), mode="eval", num_envs=1)
+            agent, _ = Agent.load(agent_path, agent_env)
+            scorer = agent.eval().scorer()
+            if scorer is None:
+                raise ValueError(f"{agent_path}: the agent has no classifier to compare with (a DQN-only agent)")
     settings = VerifySettings(around=args.around)
     crop_env = make_env(train_set, get_preset("quick"), mode="eval", num_envs=1)
     start = time.perf_counter()
@@ -102,13 +111,9 @@ def main(argv=None) -> dict:
     print(f"verifier: {args.samples} samples in {sample_s:.0f} s, {args.updates} updates in {train_s:.0f} s, final loss "
           f"{metrics['final_loss']:.4f}; test boxes ({metrics['test_positives']:.0%} positive): AUC {metrics['test_auc']:.3f}, "
           f"accuracy {metrics['test_accuracy']:.3f} -> {out / 'verifier.pt'}")
-    if agent_path is not None:
-        state = load_checkpoint(agent_path)
-        env = make_env(test_set, checkpoint_config(state, agent_path), mode="eval", num_envs=1)
-        agent, _ = Agent.load(agent_path, env)
-        agent.eval()
+    if scorer is not None:
         with torch.no_grad():
-            p_agent = box_scores(env, agent.scorer(), test["box"], test["image"])
+            p_agent = box_scores(agent_env, scorer, test["box"], test["image"])
         metrics["agent"] = str(args.agent)
         metrics["agent_test_auc"] = roc_auc(p_agent, test["label"])
         print(f"the agent's classifier on the same boxes: AUC {metrics['agent_test_auc']:.3f}")
