@@ -65,6 +65,7 @@ def main(argv=None) -> dict:
         check_writable_folder(out)
         if (out / "verifier.pt").exists() and not args.overwrite:
             raise ValueError(f"--out {out}: holds a trained verifier; pass --overwrite to replace it, or another --out")
+    with user_errors("--agent: "):
         agent_path = resolve_checkpoint(args.agent) if args.agent else None
     seed_everything(args.seed)
 

@@ -235,6 +235,12 @@ def test_the_verify_recipe_and_detect_with_its_verifier(tmp_path, write_tiny_dat
     with pytest.raises(SystemExit):
         recipe["main"](args[:-3] + ["--around", "2", "--no-progress"])
     assert "--around" in capsys.readouterr().err
+    # with an agent: its classifier's AUC on the same test boxes; a missing agent file is refused before training
+    compared = recipe["main"](args[:-3] + ["--out", str(tmp_path / "ver-agent"), "--agent", "catadioptric", "--no-progress"])
+    assert compared["agent"] == "catadioptric" and (0 <= compared["agent_test_auc"] <= 1 or math.isnan(compared["agent_test_auc"]))
+    with pytest.raises(SystemExit, match="--agent: "):
+        recipe["main"](args[:-3] + ["--out", str(tmp_path / "ver-none"), "--agent", str(tmp_path / "absent.pt"), "--no-progress"])
+    assert not (tmp_path / "ver-none" / "verifier.pt").exists()
 
     sys.path.insert(0, str(Path("recipes").resolve()))
     try:
