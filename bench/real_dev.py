@@ -43,7 +43,9 @@ def main(argv=None) -> dict:
     p.add_argument("--retry-timeouts", action="store_true", help="recipes/detect.py's --retry-timeouts")
     p.add_argument("--mirror", action="store_true", help="recipes/detect.py's --mirror")
     p.add_argument("--verifier", default=None, help="recipes/detect.py's --verifier")
-    p.add_argument("--verifier-weight", default="1.0", help="recipes/detect.py's --verifier-weight")
+    p.add_argument("--verifier-weight", type=float, default=1.0, help="recipes/detect.py's --verifier-weight")
+    p.add_argument("--continue-on", choices=("own", "score"), default="own", help="recipes/detect.py's --continue-on")
+    p.add_argument("--proposals", choices=("agent", "grid", "both"), default="agent", help="recipes/detect.py's --proposals")
     p.add_argument("--start-rings", nargs="+", default=None, metavar="RHO", help="recipes/detect.py's --start-rings")
     p.add_argument("--draw", type=int, default=3, help="frames to draw with detections and annotations")
     p.add_argument("--out", default=None)
@@ -82,7 +84,8 @@ def main(argv=None) -> dict:
                            *(["--max-steps", str(args.max_steps)] if args.max_steps is not None else []),
                            *(["--start-rings", *args.start_rings] if args.start_rings else []),
                            *(["--retry-timeouts"] if args.retry_timeouts else []), *(["--mirror"] if args.mirror else []),
-                           *(["--verifier", args.verifier, "--verifier-weight", args.verifier_weight] if args.verifier else [])])
+                           *(["--verifier", args.verifier, "--verifier-weight", str(args.verifier_weight)] if args.verifier else []),
+                           "--continue-on", args.continue_on, "--proposals", args.proposals])
     r = metrics["rbox"]
     print(f"{root.name}: {int(r['images'])} frames, {int(r['people'])} people: precision {r['precision']:.3f}, recall "
           f"{r['recall']:.3f}, AP50 {r['ap50']:.3f}, matched rotated-box IoU {r['matched_iou']:.3f} "

@@ -43,6 +43,7 @@ pixels (:func:`omnidrl.geometry.box_outline`).
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 from dataclasses import dataclass, field
@@ -55,10 +56,10 @@ from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 
 from .envs import OmniDetectionEnv
-from .envs.base import CROP_BACKENDS
+from .envs.base import CROP_BACKENDS, evenly_spaced_angles
 from .envs.omni import check_crop_grid
-from .evaluation import box_scores, run_pairs
-from .geometry import box_iou, box_mask_windowed, box_outline
+from .evaluation import blend_scores, box_scores, run_pairs
+from .geometry import box_iou, box_mask_windowed, box_outline, box_outline_area
 
 # the step limit of each run in recipes/detect.py (the agents train with 100): on synth-multi's test split the shipped
 # agent's AP50 is 0.820 at 40 steps against 0.830 at 100, at twice the frames per second (docs/results.md)
@@ -74,6 +75,10 @@ DETECT_RINGS = (1.0, 2.0, 3.0)
 # float grid_sample the agents train with and a fraction of a grey level from it on average (docs/results.md); on a
 # GPU the agent's own
 DETECT_CROP_BACKEND = "opencv"
+# proposals merged in one call of Detector._overlaps (each against the detections kept before it and the chunk's
+# better-ranked members): larger chunks measure more pairs whose better one turns out a duplicate, smaller ones make
+# more calls
+MERGE_CHUNK = 64
 
 
 def detect_start_rings(trained: float | tuple[float, ...]) -> tuple[float, ...]:
@@ -92,6 +97,7 @@ def detect_slots(frames: int) -> int:
 
 
 __all__ = ["DETECT_MAX_STEPS", "DETECT_BATCH", "DETECT_RINGS", "DETECT_CROP_BACKEND", "detect_start_rings", "detect_slots", "Detection", "Detector",
+           "GridProposals",
            "read_frames", "resolve_device", "set_threads", "coco_results", "draw_detections", "IMAGE_SUFFIXES", "VIDEO_SUFFIXES", "FrameError"]
 
 
@@ -117,6 +123,53 @@ VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpe
 
 class FrameError(ValueError):
     """A frame source that cannot be read, or a frame that does not fit the calibration."""
+
+
+@dataclass(frozen=True)
+class GridProposals:
+    """Proposals that need no search: boxes of a person's size on rings around the axis, each refined where it lies
+    (R-CNN's proposals and box regression, for world boxes), a second source of proposals beside the agent's runs
+    (:class:`Detector`'s ``grid``).
+
+    Args:
+        rings: the boxes' distances from the axis (metres), one ring each; spaced by about 1.3 times, the range of
+            distances a refiner is trained to correct (:class:`~omnidrl.refine.RefineSettings`).
+        per_ring: boxes a ring, evenly spaced in azimuth (odd rings turned by half a sector); 48 puts neighbours
+            0.13 rad apart, under half a person's width at 4 m.
+        size: each box's width and height (metres), between a seated and a standing person's.
+        iterations: refinements in a row from each box (a box may start half a person's width away).
+    """
+
+    rings: tuple[float, ...] = (0.5, 0.65, 0.85, 1.1, 1.45, 1.9, 2.45, 3.2, 4.1)
+    per_ring: int = 48
+    size: tuple[float, float] = (0.6, 1.5)
+    iterations: int = 3
+
+    def __post_init__(self) -> None:
+        rings = tuple(float(r) for r in self.rings)
+        if not rings or not all(math.isfinite(r) and r > 0 for r in rings):
+            raise ValueError(f"rings must be positive distances (metres), got {self.rings!r}")
+        if int(self.per_ring) != self.per_ring or self.per_ring < 1:
+            raise ValueError(f"per_ring must be a positive integer, got {self.per_ring!r}")
+        size = tuple(float(v) for v in self.size)
+        if len(size) != 2 or not all(math.isfinite(v) and v > 0 for v in size):
+            raise ValueError(f"size must be a positive (width, height) in metres, got {self.size!r}")
+        if int(self.iterations) != self.iterations or self.iterations < 1:
+            raise ValueError(f"iterations must be a positive integer, got {self.iterations!r}")
+        object.__setattr__(self, "rings", rings)
+        object.__setattr__(self, "size", size)
+        object.__setattr__(self, "per_ring", int(self.per_ring))
+        object.__setattr__(self, "iterations", int(self.iterations))
+
+    def boxes(self) -> Tensor:
+        """The unrefined boxes (len(rings) · per_ring, 5) float32, ring after ring."""
+        n = self.per_ring
+        out = []
+        for k, rho in enumerate(self.rings):
+            beta = evenly_spaced_angles(n, (k % 2) * math.pi / n)
+            out.append(torch.stack((torch.full((n,), rho), beta.float(), torch.zeros(n), torch.full((n,), self.size[0]),
+                                    torch.full((n,), self.size[1])), -1))
+        return torch.cat(out).float()
 
 
 @dataclass
@@ -172,7 +225,11 @@ class Detector:
             was trained with (crop_size, crop_mode, history_length, box_features, max_steps).
         select_threshold: a start runs when its score is at least this.
         continue_score: a frame is searched again (up to ``rounds``) while its last round found
-            someone new: a detection scoring at least this.
+            someone new: a detection scoring at least this (see ``continue_on``).
+        continue_on: which score of a new detection ``continue_score`` reads: ``"own"``, the score it
+            has without a verifier (the classifier's, or the trigger's confidence), so that a verifier
+            re-ranks the detections without changing where the frame is searched; or ``"score"``, the
+            score it is reported with (the same when there is no verifier).
         merge_iou: proposals overlapping a kept detection by more than this are duplicates.
         rounds: the most searches per frame (with inhibition of return between them), >= 1; a
             frame is searched again only while its last round found someone new.
@@ -200,6 +257,10 @@ class Detector:
             refiner) in place of the classifier; the classifier still selects the starts.
         verifier_weight: w in [0, 1]: a proposal scores P_own^(1−w) · P_ver^w, P_own the score it
             has without a verifier (1: the verifier's P alone).
+        grid: :class:`GridProposals`, boxes refined where they lie (needs a ``refiner``), proposed in the first round
+            beside the agent's runs, scored and merged with them (None: the agent's runs only).
+        search: whether the agent searches (False, with a ``grid``: the grid's refined boxes are the only proposals,
+            one round, no agent run).
         crop_backend: how crops are resampled (see :func:`~omnidrl.envs.base.sample_grid`):
             ``"auto"``: ``DETECT_CROP_BACKEND`` (OpenCV) on the CPU, the agent's own elsewhere;
             or ``"opencv"``, ``"kornia"``, ``"torch"``.
@@ -214,6 +275,7 @@ class Detector:
         env_options: dict | None = None,
         select_threshold: float = 0.5,
         continue_score: float = 0.5,
+        continue_on: str = "own",
         merge_iou: float = 0.3,
         rounds: int = 8,
         min_score: float = 0.0,
@@ -228,6 +290,8 @@ class Detector:
         mirror_scores: bool = False,
         verifier=None,
         verifier_weight: float = 1.0,
+        grid: GridProposals | None = None,
+        search: bool = True,
     ) -> None:
         if int(rounds) != rounds or rounds < 1:
             raise ValueError(f"rounds must be an integer >= 1, got {rounds!r}")
@@ -241,6 +305,14 @@ class Detector:
             raise ValueError("retry_timeouts searches again from a run's refined box: it needs a refiner")
         if retry_timeouts and accept_timeouts is not None:
             raise ValueError("accept_timeouts and retry_timeouts are two rules for the same runs: choose one")
+        if grid is not None and not isinstance(grid, GridProposals):
+            raise ValueError(f"grid must be a GridProposals or None, got {type(grid).__name__}")
+        if grid is not None and refiner is None:
+            raise ValueError("grid proposals are boxes refined where they lie: they need a refiner")
+        if not search and grid is None:
+            raise ValueError("search=False leaves no proposals: give a grid")
+        if continue_on not in ("own", "score"):
+            raise ValueError(f"continue_on must be 'own' or 'score', got {continue_on!r}")
         if not (isinstance(verifier_weight, (int, float)) and 0.0 <= verifier_weight <= 1.0):
             raise ValueError(f"verifier_weight must be a number in [0, 1], got {verifier_weight!r}")
         if num_envs is not None and (int(num_envs) != num_envs or num_envs < 1):
@@ -251,6 +323,7 @@ class Detector:
         self.env_options = dict(env_options or {})
         self.select_threshold = float(select_threshold)
         self.continue_score = float(continue_score)
+        self.continue_on = continue_on
         self.merge_iou = float(merge_iou)
         self.rounds = int(rounds)
         self.min_score = float(min_score)
@@ -263,6 +336,8 @@ class Detector:
         self.mirror_scores = bool(mirror_scores)
         self.verifier = verifier
         self.verifier_weight = float(verifier_weight)
+        self.grid = grid
+        self.search = bool(search)
         self.device = torch.device(device)
         if crop_backend == "auto":
             crop_backend = DETECT_CROP_BACKEND if self.device.type == "cpu" else self.env_options.get("crop_backend", "kornia")
@@ -382,44 +457,92 @@ class Detector:
             score = (score + self.scorer(flipped).reshape(-1).float()) / 2
         return score
 
-    def _proposal_scores(self, env: OmniDetectionEnv, boxes: Tensor, images: Tensor, confidence: Tensor) -> Tensor:
+    def _proposal_scores(self, env: OmniDetectionEnv, boxes: Tensor, images: Tensor, confidence: Tensor,
+                         need_own: bool = True) -> tuple[Tensor, Tensor]:
+        """The scores (n,) the proposals ``boxes`` are reported with, and their own scores (n,): the classifier's
+        P(pedestrian) of their crops (the trigger's confidence through a sigmoid without a classifier), which
+        a verifier replaces (``verifier_weight`` 1) or is blended with. With a verifier alone, the own scores are
+        measured only when ``need_own`` (else the reported scores stand in for them)."""
         w = self.verifier_weight if self.verifier is not None else 0.0
-        if w < 1.0:
+        own = None
+        if w < 1.0 or need_own:
             if self.scorer is None:
                 own = torch.sigmoid(confidence.nan_to_num(0.0))
             else:
                 own = box_scores(env, self._scorer, boxes, images, chunk=max(boxes.shape[0], 1))  # one call, as ever
             if w == 0.0:
-                return own
+                return own, own
         self.net_evals += boxes.shape[0] * self.verifier.passes
         verified = self.verifier.score(env, boxes.to(env.device), images.to(env.device), images=env.crop_images(),
                                        chunk=max(boxes.shape[0], 1))
-        return verified if w == 1.0 else own.clamp_min(1e-12) ** (1 - w) * verified.clamp_min(1e-12) ** w
+        score = blend_scores(own, verified, w)
+        return score, (score if own is None else own)
 
-    def _overlaps(self, boxes: Tensor, rects: Tensor, images: Tensor, order: Tensor, kept_boxes: list[list[Tensor]],
-                  kept_rects: list[list[Tensor]]) -> dict[int, list[tuple[int, float]]]:
-        """For each proposal i (boxes (n, 5) float64 on frames ``images``, ranked by ``order``), the IoUs with the
-        proposals ranked before it and the detections kept in earlier rounds (as ``-1``)
-        on its frame, measured in one call: ``{i: [(j, iou), ...]}``. Only pairs whose outline rectangles
-        ``rects`` (pixels, a little wider than the outlines) meet are measured: regions apart overlap by nothing."""
-        n = boxes.shape[0]
-        prior = [(img, box, rect) for img in images.unique().tolist() for box, rect in zip(kept_boxes[img], kept_rects[img])]
-        pool_boxes = torch.cat([boxes, *(box[None] for _, box, _ in prior)])
-        pool_rects = torch.cat([rects, *(rect[None] for _, _, rect in prior)])
-        pool_images = torch.cat([images, torch.tensor([img for img, _, _ in prior], dtype=images.dtype)])
-        rank = torch.empty(n, dtype=torch.long)
-        rank[order] = torch.arange(n)
-        pool_rank = torch.cat([rank, torch.full((len(prior),), -1, dtype=torch.long)])  # earlier rounds rank first
-        meet = ((pool_rects[None, :, 0] <= rects[:, None, 2]) & (rects[:, None, 0] <= pool_rects[None, :, 2])
-                & (pool_rects[None, :, 1] <= rects[:, None, 3]) & (rects[:, None, 1] <= pool_rects[None, :, 3]))
-        pairs = meet & (images[:, None] == pool_images[None, :]) & (pool_rank[None, :] < rank[:, None])
+    def _overlaps(self, boxes: Tensor, rects: Tensor, areas: Tensor, images: Tensor, rank: Tensor, cand: Tensor,
+                  pool: Tensor, kept_boxes: list[list[Tensor]], kept_rects: list[list[Tensor]],
+                  kept_areas: list[list[Tensor]]) -> dict[int, list[tuple[int, float]]]:
+        """For each proposal i of ``cand`` (indices into boxes (n, 5) float64 on frames ``images``, with their
+        outline rectangles ``rects`` (pixels, a little wider than the outlines), region areas ``areas`` and ranks
+        ``rank``), the IoUs with the proposals of ``pool`` ranked before it and with the detections kept in
+        earlier rounds (as ``-1``) on its frame that may exceed :attr:`merge_iou`, measured in one call:
+        ``{i: [(j, iou), ...]}``. Only pairs whose rectangles overlap by more than ``merge_iou`` times the larger
+        region's area are measured: their IoU, at most the regions' intersection (inside the rectangles') over
+        the larger region, cannot exceed it otherwise."""
+        prior = [(img, box, rect, area) for img in images[cand].unique().tolist()
+                 for box, rect, area in zip(kept_boxes[img], kept_rects[img], kept_areas[img])]
+        pool_boxes = torch.cat([boxes[pool], *(box[None] for _, box, _, _ in prior)])
+        pool_rects = torch.cat([rects[pool], *(rect[None] for _, _, rect, _ in prior)])
+        pool_areas = torch.cat([areas[pool], *(area[None] for _, _, _, area in prior)])
+        pool_images = torch.cat([images[pool], torch.tensor([p[0] for p in prior], dtype=images.dtype)])
+        pool_rank = torch.cat([rank[pool], torch.full((len(prior),), -1, dtype=torch.long)])  # earlier rounds rank first
+        pool_ids = torch.cat([pool, torch.full((len(prior),), -1, dtype=torch.long)])
+        r = rects[cand]
+        ix = torch.minimum(r[:, None, 2], pool_rects[None, :, 2]) - torch.maximum(r[:, None, 0], pool_rects[None, :, 0])
+        iy = torch.minimum(r[:, None, 3], pool_rects[None, :, 3]) - torch.maximum(r[:, None, 1], pool_rects[None, :, 1])
+        larger = torch.maximum(areas[cand][:, None], pool_areas[None, :])
+        meet = ix.clamp_min(0) * iy.clamp_min(0) > self.merge_iou * larger
+        pairs = meet & (images[cand][:, None] == pool_images[None, :]) & (pool_rank[None, :] < rank[cand][:, None])
         ii, jj = pairs.nonzero(as_tuple=True)
         out: dict[int, list[tuple[int, float]]] = {}
         if ii.numel():
-            ious = box_iou(self._iou_camera, pool_boxes[ii], pool_boxes[jj])
-            for i, j, iou in zip(ii.tolist(), jj.tolist(), ious.tolist()):
-                out.setdefault(i, []).append((j if j < n else -1, iou))
+            ious = box_iou(self._iou_camera, boxes[cand][ii], pool_boxes[jj])
+            for i, j, iou in zip(cand[ii].tolist(), pool_ids[jj].tolist(), ious.tolist()):
+                out.setdefault(i, []).append((j, iou))
         return out
+
+    def _agent_proposals(self, env: OmniDetectionEnv, live: Tensor, r: int):
+        """Round ``r``'s proposals of the agent on frames ``live``: the (refined) boxes (n, 5) of its runs that
+        triggered (with ``accept_timeouts``, of every run), their frames (n,), the runs' final confidence (n,) and
+        whether each triggered (n,); ``(None,) * 4`` when no start is run or nothing is proposed."""
+        scores = self._start_scores(env, live)
+        pairs = self._pairs(scores, first_round=r == 0)
+        if pairs.numel() == 0:
+            return (None,) * 4
+        pairs[:, 0] = live[pairs[:, 0]]  # rows of the live frames -> frame indices
+        res = self._search(env, pairs)
+        if self.retry_timeouts and not bool(res["triggered"].all()):  # time-outs searched again from their refined box
+            again = (~res["triggered"]).nonzero().flatten()
+            second = self._search(env, pairs[again], self._refine(env, res["box"][again], pairs[again, 0]))
+            for key in ("triggered", "box", "confidence"):
+                res[key][again] = second[key]
+        hit = res["triggered"] if self.accept_timeouts is None else torch.ones_like(res["triggered"])
+        if not hit.any():
+            return (None,) * 4
+        boxes, images = res["box"][hit], pairs[hit, 0]
+        if self.refiner is not None:  # the refined boxes are the proposals from here on
+            boxes = self._refine(env, boxes, images)
+        return boxes, images, res["confidence"][hit], res["triggered"][hit]
+
+    def _grid_proposals(self, env: OmniDetectionEnv, live: Tensor) -> tuple[Tensor, Tensor]:
+        """The :attr:`grid`'s boxes on every frame of ``live``, each refined :attr:`GridProposals.iterations` times:
+        boxes (n, 5) and their frames (n,)."""
+        grid = self.grid.boxes()
+        boxes = grid.repeat(live.numel(), 1)
+        images = live.repeat_interleave(grid.shape[0])
+        refiner = copy.copy(self.refiner)
+        refiner.iterations = self.grid.iterations
+        self.net_evals += boxes.shape[0] * refiner.passes
+        return refiner.refine(env, boxes.to(env.device), images.to(env.device), images=env.crop_images()).cpu(), images
 
     # ------------------------------------------------------------------ the search
     @torch.no_grad()
@@ -445,39 +568,49 @@ class Detector:
         found: list[list[Detection]] = [[] for _ in range(b)]
         kept_boxes: list[list[Tensor]] = [[] for _ in range(b)]
         kept_rects: list[list[Tensor]] = [[] for _ in range(b)]
+        kept_areas: list[list[Tensor]] = [[] for _ in range(b)]
         active = torch.ones(b, dtype=torch.bool)  # frames still searched: the last round found someone new there
-        for r in range(self.rounds):
+        for r in range(self.rounds if self.search else 1):
             live = active.nonzero().flatten()
-            scores = self._start_scores(env, live)
-            pairs = self._pairs(scores, first_round=r == 0)
-            if pairs.numel() == 0:
+            boxes, images, confidence, triggered = self._agent_proposals(env, live, r) if self.search else (None,) * 4
+            if r == 0 and self.grid is not None:  # the grid's refined boxes join the first round's proposals
+                g_boxes, g_images = self._grid_proposals(env, live)
+                g_conf, g_trig = torch.full((g_boxes.shape[0],), math.nan), torch.ones(g_boxes.shape[0], dtype=torch.bool)
+                if boxes is None:
+                    boxes, images, confidence, triggered = g_boxes, g_images, g_conf, g_trig
+                else:
+                    boxes, images = torch.cat((boxes, g_boxes)), torch.cat((images, g_images))
+                    confidence, triggered = torch.cat((confidence, g_conf)), torch.cat((triggered, g_trig))
+            if boxes is None or boxes.shape[0] == 0:
                 break
-            pairs[:, 0] = live[pairs[:, 0]]  # rows of the live frames -> frame indices
-            res = self._search(env, pairs)
-            if self.retry_timeouts and not bool(res["triggered"].all()):  # time-outs searched again from their refined box
-                again = (~res["triggered"]).nonzero().flatten()
-                second = self._search(env, pairs[again], self._refine(env, res["box"][again], pairs[again, 0]))
-                for key in ("triggered", "box", "confidence"):
-                    res[key][again] = second[key]
-            hit = res["triggered"] if self.accept_timeouts is None else torch.ones_like(res["triggered"])
-            if not hit.any():
-                break
-            boxes, images = res["box"][hit], pairs[hit, 0]
-            if self.refiner is not None:  # the refined boxes are the proposals from here on
-                boxes = self._refine(env, boxes, images)
-            score = self._proposal_scores(env, boxes, images, res["confidence"][hit])
+            # the own scores decide whether a frame is searched again: not needed in the last round
+            last = r + 1 >= (self.rounds if self.search else 1)
+            score, own = self._proposal_scores(env, boxes, images, confidence, need_own=self.continue_on == "own" and not last)
+            if self.continue_on == "score":
+                own = score
             if self.accept_timeouts is not None:  # the time-outs scoring below the bar are no proposals
-                keep = res["triggered"] | (score >= self.accept_timeouts)
-                boxes, images, score = boxes[keep], images[keep], score[keep]
+                keep = triggered | (score >= self.accept_timeouts)
+                boxes, images, score, own = boxes[keep], images[keep], score[keep], own[keep]
                 if not keep.any():
                     break
             active = torch.zeros(b, dtype=torch.bool)
             outlines = box_outline(self._iou_camera, boxes.to(torch.float64))  # (n, V, 2) pixels
             rects = torch.cat((outlines.amin(1) - 2.0, outlines.amax(1) + 2.0), -1)  # (n, 4) u0, v0, u1, v1
             order = torch.argsort(-score, stable=True)
-            overlaps = self._overlaps(boxes.to(torch.float64), rects, images, order, kept_boxes, kept_rects)
+            rank = torch.empty_like(order)
+            rank[order] = torch.arange(order.numel())
+            boxes64 = boxes.to(torch.float64)
+            areas = box_outline_area(self._iou_camera, boxes64)  # the areas box_iou divides by
             kept_now: dict[int, Detection] = {}
-            for i in order.tolist():
+            earlier = ([list(x) for x in kept_boxes], [list(x) for x in kept_rects], [list(x) for x in kept_areas])  # rounds before
+            # greedy merging, best first: each proposal is measured against the detections kept before it, a chunk of
+            # proposals in one call (against the kept ones and the chunk's own better-ranked members)
+            overlaps: dict[int, list[tuple[int, float]]] = {}
+            for k, i in enumerate(order.tolist()):
+                if k % MERGE_CHUNK == 0:
+                    cand = order[k : k + MERGE_CHUNK]
+                    pool = torch.cat((torch.tensor(list(kept_now), dtype=torch.long), cand))
+                    overlaps = self._overlaps(boxes64, rects, areas, images, rank, cand, pool, *earlier)
                 s = float(score[i])
                 if s < self.min_score:
                     continue
@@ -492,9 +625,10 @@ class Detector:
                 kept_now[i] = Detection(tuple(float(v) for v in box), s, np.concatenate((outline, outline[:1])), r)
                 kept_boxes[img].append(box)
                 kept_rects[img].append(rects[i])
+                kept_areas[img].append(areas[i])
                 found[img].append(kept_now[i])
-                active[img] |= s >= self.continue_score  # someone new
-                if r + 1 < self.rounds:  # inhibition of return: the next round does not see this person
+                active[img] |= float(own[i]) >= self.continue_score  # someone new
+                if not last:  # inhibition of return: the next round does not see this person
                     env.black_out(img, box_mask_windowed(self._iou_camera, box))
             if not active.any():
                 break

@@ -44,7 +44,7 @@ from tqdm.auto import tqdm
 from .envs.base import TRIGGER, BoxSearchEnv, as_pixels
 
 __all__ = [
-    "RunRecords", "run_pairs", "score_starts", "box_scores", "select_pairs", "detection_metrics", "evaluate", "format_paper_table",
+    "RunRecords", "run_pairs", "score_starts", "box_scores", "blend_scores", "select_pairs", "detection_metrics", "evaluate", "format_paper_table",
     "match_detections", "matched_ious", "average_precision", "roc_auc", "multi_person_metrics",
 ]
 
@@ -257,6 +257,20 @@ def detection_metrics(records: RunRecords, rank: Tensor, num_images: int, iou_th
     else:  # nothing detected, or pixel boxes: no world position to compare
         metrics.update(rmse_rho=math.nan, rmse_beta=math.nan, std_rho=math.nan, std_beta=math.nan)
     return metrics
+
+
+def blend_scores(own: Tensor, verified: Tensor, weight: float) -> Tensor:
+    """The weighted geometric mean ``own^(1−weight) · verified^weight`` of two probabilities (n,) (``weight`` 1: the
+    verifier's alone, 0: the own score), each clamped at 1e-12 so that a zero does not make the other irrelevant
+    by NaN."""
+    w = float(weight)
+    if not 0.0 <= w <= 1.0:
+        raise ValueError(f"weight must be in [0, 1], got {weight!r}")
+    if w == 1.0:
+        return verified
+    if w == 0.0:
+        return own
+    return own.clamp_min(1e-12) ** (1 - w) * verified.clamp_min(1e-12) ** w
 
 
 def box_scores(env: BoxSearchEnv, scorer: Callable[[TensorDictBase], Tensor], box: Tensor, image_index: Tensor,

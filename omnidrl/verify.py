@@ -37,11 +37,13 @@ from tensordict import TensorDict
 from torch import Tensor, nn
 
 from .checkpoint import CheckpointError, build_network, load_checkpoint, save_checkpoint
+from .evaluation import blend_scores, roc_auc  # noqa: F401 - re-exported: the verifier's measures
 from .geometry import box_corners
 from .refine import (H_BOUNDS, RHO_BOUNDS, W_BOUNDS, BoxRefiner, RefineSettings, _mirrored_features, box_features,
                      crop_boxes, draw_samples, fit_samples, perturb_boxes)
 
-__all__ = ["BoxVerifier", "Verifier", "VerifySettings", "make_verify_samples", "mirror_samples", "train_verifier", "roc_auc"]
+__all__ = ["BoxVerifier", "Verifier", "VerifySettings", "blend_scores", "make_verify_samples", "mirror_samples", "train_verifier",
+           "roc_auc"]
 
 
 class BoxVerifier(BoxRefiner):
@@ -127,24 +129,6 @@ def make_verify_samples(env, count: int, settings: VerifySettings = VerifySettin
 
     return draw_samples(env, count, draw, seed=seed, batch=batch, augment=augment, progress=progress, what="box verifier",
                         failure="boxes inside the camera's view")
-
-
-def roc_auc(scores: Tensor, labels: Tensor) -> float:
-    """The area under the ROC curve of ``scores`` (n,) for binary ``labels`` (n,): the chance that a
-    random positive scores above a random negative (ties count a half); NaN without both classes."""
-    scores, labels = scores.reshape(-1).double(), labels.reshape(-1).bool()
-    pos, neg = int(labels.sum()), int((~labels).sum())
-    if pos == 0 or neg == 0:
-        return float("nan")
-    order = torch.argsort(scores)
-    ranks = torch.empty_like(scores)
-    sorted_scores = scores[order]
-    # average ranks of tied scores (1-based)
-    _, inverse, counts = torch.unique_consecutive(sorted_scores, return_inverse=True, return_counts=True)
-    ends = counts.cumsum(0).double()
-    mid = ends - (counts.double() - 1) / 2
-    ranks[order] = mid[inverse]
-    return float((ranks[labels].sum() - pos * (pos + 1) / 2) / (pos * neg))
 
 
 def mirror_samples(td: TensorDict) -> TensorDict:

@@ -16,6 +16,7 @@ See :mod:`omnidrl.detect` for the search (starts, merging, inhibition of return)
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import sys
@@ -29,7 +30,7 @@ from tqdm.auto import tqdm
 
 from omnidrl.camera import CalibrationError
 from omnidrl.cli import user_errors
-from omnidrl.detect import (DETECT_BATCH, DETECT_MAX_STEPS, Detector, FrameError, coco_results, draw_detections,
+from omnidrl.detect import (DETECT_BATCH, DETECT_MAX_STEPS, Detector, FrameError, GridProposals, coco_results, draw_detections,
                             read_frames, resolve_device, set_threads)
 from omnidrl.evaluation import multi_person_metrics
 from omnidrl.geometry import box_iou
@@ -78,7 +79,11 @@ def parse_args(argv) -> argparse.Namespace:
                    help="how crops are resampled: auto = OpenCV on the CPU (fastest), the agent's own (kornia, as in "
                         "training) on a GPU")
     p.add_argument("--continue-score", type=float, default=0.5, help="a frame is searched again while its last round found "
-                   "a detection scoring at least this")
+                   "a detection scoring at least this (see --continue-on)")
+    p.add_argument("--continue-on", choices=("own", "score"), default="own",
+                   help="which score of a new detection --continue-score reads: 'own', the agent's (its classifier's), so a "
+                        "--verifier re-ranks the detections without changing where frames are searched; or 'score', the "
+                        "score the detection is reported with")
     p.add_argument("--min-score", type=float, default=0.0, help="drop detections scoring below this")
     p.add_argument("--accept-timeouts", type=float, default=None, metavar="P",
                    help="also propose the boxes of runs that ran out of steps without triggering, kept when they score at "
@@ -93,6 +98,17 @@ def parse_args(argv) -> argparse.Namespace:
     p.add_argument("--mirror", action="store_true",
                    help="test-time mirroring: every refinement and every classifier (and verifier) score is the mean of the "
                         "crop's and of its mirror image's (twice those networks' passes)")
+    p.add_argument("--proposals", choices=("agent", "grid", "both"), default="agent",
+                   help="where detections come from: the agent's runs; 'grid': boxes of a person's size on rings around "
+                        "the axis, each refined where it lies (no agent run; needs a refiner); 'both' (the grid's join "
+                        "the first round's)")
+    p.add_argument("--grid-rings", type=float, nargs="+", default=list(GridProposals.rings), metavar="RHO",
+                   help="the grid's ring distances, metres")
+    p.add_argument("--grid-per-ring", type=int, default=GridProposals.per_ring, help="the grid's boxes a ring")
+    p.add_argument("--grid-size", type=float, nargs=2, default=list(GridProposals.size), metavar=("W", "H"),
+                   help="the grid boxes' width and height, metres")
+    p.add_argument("--grid-iterations", type=int, default=GridProposals.iterations,
+                   help="refinements in a row from each grid box")
     p.add_argument("--device", default="cpu", help="cpu, cuda, ... or auto (CUDA when available)")
     p.add_argument("--save-images", action="store_true", help="also write every frame with its detections to <out>/frames/")
     p.add_argument("--save-video", action="store_true", help="also write the frames with their detections as <out>/detections.mp4")
@@ -130,6 +146,14 @@ def parse_args(argv) -> argparse.Namespace:
         p.error(f"--verifier-weight must be in [0, 1], got {args.verifier_weight}")
     if args.verifier_weight != 1.0 and not args.verifier:
         p.error("--verifier-weight weighs a verifier's score: it needs --verifier")
+    args.grid = None
+    if args.proposals != "agent":
+        if args.refiner == "none":
+            p.error(f"--proposals {args.proposals}: grid boxes are refined where they lie: they need a --refiner")
+        try:
+            args.grid = GridProposals(tuple(args.grid_rings), args.grid_per_ring, tuple(args.grid_size), args.grid_iterations)
+        except ValueError as exc:
+            p.error(f"--grid-*: {exc}")
     return args
 
 
@@ -209,10 +233,11 @@ def main(argv=None) -> dict:
         # one detector per camera (a dataset may have a calibration per image), all with the checkpoint's agent
         detectors = [Detector.from_checkpoint(checkpoint, c, device=args.device, rounds=args.rounds, max_steps=args.max_steps,
                                               merge_iou=args.merge_iou, select_threshold=args.select_threshold, continue_score=args.continue_score,
-                                              min_score=args.min_score, refiner=refiner, start_rings=args.start_rings,
+                                              continue_on=args.continue_on, min_score=args.min_score, refiner=refiner, start_rings=args.start_rings,
                                               crop_backend=args.crop_backend, accept_timeouts=args.accept_timeouts,
                                               retry_timeouts=args.retry_timeouts, mirror_scores=args.mirror,
-                                              verifier=verifier, verifier_weight=args.verifier_weight)
+                                              verifier=verifier, verifier_weight=args.verifier_weight,
+                                              grid=args.grid, search=args.proposals != "grid")
                      for c in search_cameras]
     except (FileNotFoundError, ValueError, CalibrationError) as exc:  # (CheckpointError is a ValueError)
         sys.exit(f"error: {exc}")
@@ -305,8 +330,9 @@ def main(argv=None) -> dict:
                "start_rings": list(detectors[0].env_options["start_rho"]), "input": args.input or f"{args.data}:{args.split}", "device": args.device,
                "batch": args.batch, "rounds": args.rounds, "max_steps": detectors[0].env_options.get("max_steps"),
                "merge_iou": args.merge_iou, "select_threshold": args.select_threshold, "continue_score": args.continue_score,
-               "crop_backend": detectors[0].crop_backend, "mirror": args.mirror,
-               "verifier": None if verifier is None else str(verifier.path), "verifier_weight": args.verifier_weight}
+               "continue_on": args.continue_on, "crop_backend": detectors[0].crop_backend, "mirror": args.mirror,
+               "verifier": None if verifier is None else str(verifier.path), "verifier_weight": args.verifier_weight,
+               "proposals": args.proposals, "grid": None if args.grid is None else dataclasses.asdict(args.grid)}
     if truth is not None and done:
         scored = multi_person_metrics(results, scored_truth, result_iou, iou_threshold=0.5)
         metrics.update(scored)

@@ -17,7 +17,7 @@ from omnidrl.detect import Detector, FrameError, read_frames
 from omnidrl.envs import NUM_ACTIONS, TRIGGER, OmniDetectionEnv
 from omnidrl.envs.oracle import GreedyIoUPolicy
 from omnidrl.evaluation import average_precision, match_detections, multi_person_metrics
-from omnidrl.geometry import box_iou, box_mask, box_outline
+from omnidrl.geometry import box_iou, box_mask, box_outline, box_outline_area
 from omnidrl.agent import Agent, extra_dim
 from omnidrl.config import get_preset
 from omnidrl.modules import DQNNet, MultiTaskNet
@@ -717,3 +717,32 @@ def test_detector_frame_after_frame_reuses_its_environment():
     detector.crop_backend = "kornia"  # another setting: a new environment
     detector.detect(frames[0])
     assert id(detector._last_env[1]) not in envs
+
+
+def test_merging_measures_every_pair_that_could_be_a_duplicate(cam):
+    """The pairs the merge skips (their outline rectangles overlap too little) are exactly pairs whose IoU is at most
+    merge_iou: against every pair's IoU measured by box_iou, on boxes crowded on one frame."""
+    g = torch.Generator().manual_seed(3)
+    n = 60
+    u = torch.rand(n, 5, generator=g, dtype=torch.float64)
+    boxes = torch.stack((1.2 + 0.8 * u[:, 0], 0.6 * u[:, 1], torch.zeros(n), 0.4 + 0.4 * u[:, 3], 1.4 + 0.4 * u[:, 4]), -1)
+    outlines = box_outline(cam.to("cpu", torch.float64), boxes)
+    rects = torch.cat((outlines.amin(1) - 2.0, outlines.amax(1) + 2.0), -1)
+    order = torch.randperm(n, generator=g)
+    rank = torch.empty(n, dtype=torch.long)
+    rank[order] = torch.arange(n)
+    for merge_iou in (0.1, 0.3, 0.6):
+        det = Detector(cam, lambda td: td, merge_iou=merge_iou)
+        areas = box_outline_area(cam.to("cpu", torch.float64), boxes)
+        every = torch.arange(n)
+        got = det._overlaps(boxes, rects, areas, torch.zeros(n, dtype=torch.long), rank, every, every, [[]], [[]], [[]])
+        ii, jj = torch.tril_indices(n, n, -1)
+        ious = box_iou(cam.to("cpu", torch.float64), boxes[ii], boxes[jj])
+        want = set()
+        for i, j, iou in zip(ii.tolist(), jj.tolist(), ious.tolist()):
+            if iou > merge_iou:  # the later-ranked one of the pair is the candidate duplicate
+                want.add((i, j) if rank[i] > rank[j] else (j, i))
+        found = {(i, j) for i, pairs in got.items() for j, iou in pairs if iou > merge_iou}
+        assert found == want and len(want) > 5, merge_iou
+        measured = sum(len(v) for v in got.values())
+        assert measured < n * (n - 1) / 2  # and not every pair was measured

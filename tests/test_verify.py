@@ -9,7 +9,7 @@ import torch
 
 from omnidrl.camera import UnifiedCamera, look_down_pose
 from omnidrl.checkpoint import CheckpointError
-from omnidrl.detect import Detector
+from omnidrl.detect import Detector, GridProposals
 from omnidrl.geometry import box_iou
 from omnidrl.refine import BoxRefiner, Refiner, RefineSettings, encode_offsets
 from omnidrl.verify import BoxVerifier, Verifier, VerifySettings, make_verify_samples, roc_auc, train_verifier
@@ -214,6 +214,134 @@ def test_detector_scores_with_the_verifier(cam):
         Detector(cam, trigger_at_once, brightness, verifier=FarScoresHigh(), verifier_weight=1.5)
 
 
+class ConstantVerifier(FarScoresHigh):
+    """A stand-in verifier scoring every box ``value``, recording what it scored (one entry a round)."""
+
+    def __init__(self, value):
+        super().__init__()
+        self.value = value
+
+    def score(self, env, box, image_idx, images=None, chunk=256):
+        self.seen.append(box.clone())
+        return torch.full((box.shape[0],), self.value)
+
+
+def test_whether_a_frame_is_searched_again_reads_the_own_or_the_reported_score(cam):
+    """Round 0 triggers at every start; a second round (searched only while round 0 found a detection scoring at
+    least continue_score) proposes the same boxes again, which the verifier records before they merge."""
+    frames = paint(cam, [random_people(2, 5)])
+    opts = dict(env_options={"crop_size": 16}, select_threshold=0.0, rounds=3, num_envs=6)
+    high = lambda td: torch.full((td.shape[0],), 0.9)  # noqa: E731 - stand-in classifiers of one score
+    low = lambda td: torch.full((td.shape[0],), 0.1)  # noqa: E731
+    rounds = {}
+    for cls_name, scorer in (("high", high), ("low", low)):
+        for ver_value in (0.9, 0.1):
+            for on in ("own", "score"):
+                verifier = ConstantVerifier(ver_value)
+                (dets,) = Detector(cam, trigger_at_once, scorer, verifier=verifier, continue_on=on, **opts).detect(frames)
+                assert len(dets) == 6 and all(d.search_round == 0 for d in dets)  # round 1 found no one new
+                assert all(d.score == pytest.approx(ver_value) for d in dets)  # reported: the verifier's alone
+                rounds[cls_name, ver_value, on] = len(verifier.seen)
+    for (cls_name, ver_value, on), n in rounds.items():  # a second round exactly when the score read is >= 0.5
+        expect = (cls_name == "high") if on == "own" else (ver_value > 0.5)
+        assert n == (2 if expect else 1), (cls_name, ver_value, on, n)
+    with pytest.raises(ValueError, match="continue_on"):
+        Detector(cam, trigger_at_once, high, continue_on="verifier")
+
+
+# ---------------------------------------------------------------------- grid proposals
+def test_grid_boxes_lie_on_their_rings_evenly_spaced():
+    grid = GridProposals(rings=(1.0, 2.0, 3.5), per_ring=8, size=(0.5, 1.4), iterations=2)
+    boxes = grid.boxes()
+    assert boxes.shape == (24, 5) and boxes.dtype == torch.float32
+    for k, rho in enumerate((1.0, 2.0, 3.5)):
+        ring = boxes[8 * k : 8 * (k + 1)].double()
+        assert torch.allclose(ring[:, 0], torch.full((8,), rho, dtype=F64))
+        assert torch.allclose(ring[:, 2:], torch.tensor([0.0, 0.5, 1.4], dtype=F64).expand(8, 3))
+        beta = torch.sort(torch.remainder(ring[:, 1], 2 * math.pi)).values  # 45 degrees apart, odd rings turned by 22.5
+        expect = torch.tensor([i * math.pi / 4 + (k % 2) * math.pi / 8 for i in range(8)], dtype=F64)
+        assert torch.allclose(beta, expect, atol=1e-6)
+    for bad in (dict(rings=()), dict(rings=(1.0, -1.0)), dict(per_ring=0), dict(size=(0.5, math.nan)), dict(iterations=0)):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            GridProposals(**bad)
+
+
+class SnapToPeople:
+    """A stand-in refiner: a box within 1 m (on the floor) of one of ``people`` becomes that person's box, others stay;
+    records each call's number of boxes and iterations."""
+
+    mirror = False
+
+    def __init__(self, people, iterations=2):
+        self.people = torch.tensor(people, dtype=torch.float32)
+        self.iterations = iterations
+        self.calls = []
+
+    @property
+    def passes(self):
+        return self.iterations
+
+    def refine(self, env, boxes, image_idx, images=None):
+        self.calls.append((boxes.shape[0], self.iterations))
+        xy = lambda b: torch.stack((b[:, 0] * b[:, 1].cos(), b[:, 0] * b[:, 1].sin()), -1)  # noqa: E731
+        d = torch.cdist(xy(boxes.float()), xy(self.people))
+        near, who = d.min(1)
+        return torch.where((near < 1.0)[:, None], self.people[who], boxes.float())
+
+
+class OnPeople(FarScoresHigh):
+    """A stand-in verifier: 0.9 for a box that is one of ``people``, 0.1 for any other."""
+
+    def __init__(self, people):
+        super().__init__()
+        self.people = torch.tensor(people, dtype=torch.float32)
+
+    def score(self, env, box, image_idx, images=None, chunk=256):
+        self.seen.append(box.clone())
+        on = (box[:, None, :].float() - self.people[None]).abs().amax(-1).amin(1) < 1e-5
+        return torch.where(on, 0.9, 0.1)
+
+
+def test_grid_proposals_are_refined_scored_and_merged_with_or_without_the_agent(cam, monkeypatch):
+    import omnidrl.detect as detect_module
+
+    people = [(1.6, 0.3, 0.0, 0.6, 1.7), (2.4, -2.2, 0.0, 0.6, 1.6)]
+    frames = paint(cam, [people])
+    grid = GridProposals(rings=(1.5, 2.5), per_ring=8, size=(0.6, 1.5), iterations=3)
+    opts = dict(env_options={"crop_size": 16}, select_threshold=0.0, rounds=1, num_envs=6)
+    refiner, verifier = SnapToPeople(people), OnPeople(people)
+    alone = Detector(cam, trigger_at_once, brightness, refiner=refiner, verifier=verifier, grid=grid, search=False, **opts)
+    (dets,) = alone.detect(frames)
+    assert refiner.calls == [(16, 3)] and [v.shape[0] for v in verifier.seen] == [16]  # the grid's own refinements
+    assert alone.net_evals == 16 * 3 + 16  # no agent step, no start scored
+    top = sorted((d.box for d in dets[:2]), key=lambda b: b[0])
+    assert [d.score for d in dets[:2]] == pytest.approx([0.9, 0.9])
+    for got, want in zip(top, people):  # every grid box near a person became that person's box, merged into one
+        assert got == pytest.approx(want, abs=1e-6)
+    plain = {tuple(round(v, 5) for v in b) for b in grid.boxes().double().tolist()}
+    assert all(d.score == pytest.approx(0.1) and tuple(round(v, 5) for v in d.box) in plain for d in dets[2:])
+    floor = lambda b: (b[0] * math.cos(b[1]), b[0] * math.sin(b[1]))  # noqa: E731
+    left = [b for b in grid.boxes().tolist() if min(math.dist(floor(b), floor(p)) for p in people) >= 1.0]
+    assert len(dets) == 2 + len(left) and 0 < len(left) < 16  # the others as they were: 0.6 m boxes 1.2 m or more apart
+    near = [sum(math.dist(floor(b), floor(p)) < 1.0 and min(range(2), key=lambda q: math.dist(floor(b), floor(people[q]))) == k
+                for b in grid.boxes().tolist()) for k, p in enumerate(people)]
+    runs = {round(d.box[0], 4): d.runs for d in dets[:2]}
+    assert [runs[round(p[0], 4)] for p in people] == near  # every grid box that became a person merged into it
+    for chunk in (1, 3):  # merged a few proposals a call or one at a time: the same detections
+        monkeypatch.setattr(detect_module, "MERGE_CHUNK", chunk)
+        (again,) = Detector(cam, trigger_at_once, brightness, refiner=SnapToPeople(people), verifier=OnPeople(people),
+                            grid=grid, search=False, **opts).detect(frames)
+        assert [(d.box, d.score, d.runs) for d in again] == [(d.box, d.score, d.runs) for d in dets]
+    refiner, verifier = SnapToPeople(people), OnPeople(people)
+    both = Detector(cam, trigger_at_once, brightness, refiner=refiner, verifier=verifier, grid=grid, **opts)
+    both.detect(frames)  # the agent's six runs (refined as ever), then the grid's boxes, scored in one call
+    assert refiner.calls == [(6, 2), (16, 3)] and [v.shape[0] for v in verifier.seen] == [6 + 16]
+    with pytest.raises(ValueError, match="refiner"):
+        Detector(cam, trigger_at_once, brightness, grid=grid)
+    with pytest.raises(ValueError, match="grid"):
+        Detector(cam, trigger_at_once, brightness, refiner=refiner, search=False)
+
+
 # ---------------------------------------------------------------------- the recipes
 def test_the_verify_recipe_and_detect_with_its_verifier(tmp_path, write_tiny_dataset, capsys):
     import json
@@ -257,3 +385,13 @@ def test_the_verify_recipe_and_detect_with_its_verifier(tmp_path, write_tiny_dat
     with pytest.raises(SystemExit):
         detect.main(base + ["--verifier-weight", "0.5", "--out", str(tmp_path / "det3")])
     assert "needs --verifier" in capsys.readouterr().err
+    # grid proposals through the recipe: no agent run, the grid's boxes refined and scored; refused without a refiner
+    g = detect.main(base + ["--proposals", "grid", "--grid-rings", "1.5", "2.5", "--grid-per-ring", "6",
+                            "--verifier", str(tmp_path / "ver" / "verifier.pt"), "--out", str(tmp_path / "det-grid")])
+    assert g["proposals"] == "grid" and list(g["grid"]["rings"]) == [1.5, 2.5] and g["grid"]["per_ring"] == 6
+    assert g["net_evals_per_frame"] == 12 * 3 + 12  # the refiner's three passes and the verifier's one, per grid box
+    for bad, said in ((["--proposals", "both", "--refiner", "none"], "need a --refiner"),
+                      (["--proposals", "grid", "--grid-per-ring", "0"], "per_ring")):
+        with pytest.raises(SystemExit):
+            detect.main(base + bad + ["--out", str(tmp_path / "det-bad")])
+        assert said in capsys.readouterr().err
