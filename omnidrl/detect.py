@@ -21,10 +21,16 @@
    (:func:`omnidrl.geometry.box_iou`, the paper's IoU of projected regions) with an
    already kept detection exceeds ``merge_iou`` is a duplicate and dropped.
 5. **Inhibition of return.** The region of every new detection is blacked out and steps 1–4
-   run again on the frames where the round found someone new (a detection scoring at least
-   ``continue_score``), looking for the people it missed: a frame's search goes on while it
-   finds people, so there is no cap on people per frame, only the budget ``rounds`` (at most
-   that many rounds).
+   run again on the frames where the round found someone new (a detection whose own score,
+   before any verifier, is at least ``continue_score``; ``continue_on``), looking for the people
+   it missed: a frame's search goes on while it finds people, so there is no cap on people per
+   frame, only the budget ``rounds`` (at most that many rounds).
+
+Proposals without a search (``grid``, :class:`GridProposals`): boxes of a person's size on rings around
+the axis, each refined where it lies, join the first round's proposals (with ``search=False`` they are
+the only ones: no agent run) and are scored and merged as in steps 3 and 4. Merging measures each
+proposal only against the detections kept before it, and only pairs whose outline rectangles can hold
+a duplicate's overlap.
 
 All frames of a batch are searched at once, in one batched environment, whose crops are
 resampled on the CPU by OpenCV from channels-last uint8 frames (``crop_backend``,
