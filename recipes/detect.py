@@ -147,6 +147,10 @@ def parse_args(argv) -> argparse.Namespace:
     if args.verifier_weight != 1.0 and not args.verifier:
         p.error("--verifier-weight weighs a verifier's score: it needs --verifier")
     args.grid = None
+    grid_given = [f"--grid-{n.replace('_', '-')}" for n, default in (("rings", list(GridProposals.rings)), ("per_ring", GridProposals.per_ring),
+                  ("size", list(GridProposals.size)), ("iterations", GridProposals.iterations)) if getattr(args, f"grid_{n}") != default]
+    if grid_given and args.proposals == "agent":
+        p.error(f"{', '.join(grid_given)} set the grid's proposals: they need --proposals grid or both")
     if args.proposals != "agent":
         if args.refiner == "none":
             p.error(f"--proposals {args.proposals}: grid boxes are refined where they lie: they need a --refiner")

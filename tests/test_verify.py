@@ -391,7 +391,8 @@ def test_the_verify_recipe_and_detect_with_its_verifier(tmp_path, write_tiny_dat
     assert g["proposals"] == "grid" and list(g["grid"]["rings"]) == [1.5, 2.5] and g["grid"]["per_ring"] == 6
     assert g["net_evals_per_frame"] == 12 * 3 + 12  # the refiner's three passes and the verifier's one, per grid box
     for bad, said in ((["--proposals", "both", "--refiner", "none"], "need a --refiner"),
-                      (["--proposals", "grid", "--grid-per-ring", "0"], "per_ring")):
+                      (["--proposals", "grid", "--grid-per-ring", "0"], "per_ring"),
+                      (["--grid-iterations", "2"], "--grid-iterations set the grid")):
         with pytest.raises(SystemExit):
             detect.main(base + bad + ["--out", str(tmp_path / "det-bad")])
         assert said in capsys.readouterr().err
