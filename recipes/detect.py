@@ -85,6 +85,9 @@ def parse_args(argv) -> argparse.Namespace:
                         "--verifier re-ranks the detections without changing where frames are searched; or 'score', the "
                         "score the detection is reported with")
     p.add_argument("--min-score", type=float, default=0.0, help="drop detections scoring below this")
+    p.add_argument("--show-score", type=float, default=0.0,
+                   help="draw only the detections scoring at least this in the recording, --save-images and --save-video "
+                        "(the files keep them all; with --proposals grid, 0.5 shows the confident ones)")
     p.add_argument("--accept-timeouts", type=float, default=None, metavar="P",
                    help="also propose the boxes of runs that ran out of steps without triggering, kept when they score at "
                         "least P (default: triggers only)")
@@ -142,6 +145,8 @@ def parse_args(argv) -> argparse.Namespace:
             p.error(f"--start-rings: distances must lie in (0, 100) metres, got {' '.join(map(str, args.start_rings))}")
     if args.rbox_annotations and not args.input:
         p.error("--rbox-annotations goes with --input (the annotated frames)")
+    if not (0.0 <= args.show_score <= 1.0):
+        p.error(f"--show-score must be in [0, 1], got {args.show_score}")
     if not (0.0 <= args.verifier_weight <= 1.0):
         p.error(f"--verifier-weight must be in [0, 1], got {args.verifier_weight}")
     if args.verifier_weight != 1.0 and not args.verifier:
@@ -271,8 +276,9 @@ def main(argv=None) -> dict:
             jsonl.write(json.dumps(line) + "\n")
             jsonl.flush()
             lines.append(line)
+            shown = [d for d in dets if d.score >= args.show_score]  # what the pictures and the recording draw
             if args.save_images or args.save_video:
-                picture = draw_detections(image, [d.to_json() for d in dets], camera)
+                picture = draw_detections(image, [d.to_json() for d in shown], camera)
                 if args.save_images:
                     (out / "frames").mkdir(exist_ok=True)
                     cv2.imwrite(str(out / "frames" / f"{index:06d}.jpg"), picture)
@@ -292,7 +298,8 @@ def main(argv=None) -> dict:
                 scored_truth.append(gt)
                 result_iou.append(lambda a, b, cam=iou_cameras[k]: box_iou(cam, a, b))
             if logger is not None:
-                logger.log_detections(index, image, camera, boxes, scores.tolist(), name=name, gt_boxes=gt)
+                keep = scores >= args.show_score
+                logger.log_detections(index, image, camera, boxes[keep], scores[keep].tolist(), name=name, gt_boxes=gt)
             people += len(dets)
             done += 1
         bar.set_postfix(people=people, failed=len(failed))

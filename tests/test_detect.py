@@ -13,7 +13,8 @@ import pytest
 import torch
 
 from omnidrl.camera import UnifiedCamera, look_down_pose, save_calibration
-from omnidrl.detect import Detector, FrameError, read_frames
+from omnidrl.ocam import load_camera
+from omnidrl.detect import Detector, FrameError, draw_detections, read_frames
 from omnidrl.envs import NUM_ACTIONS, TRIGGER, OmniDetectionEnv
 from omnidrl.envs.oracle import GreedyIoUPolicy
 from omnidrl.evaluation import average_precision, match_detections, multi_person_metrics
@@ -628,6 +629,21 @@ def test_detect_writes_coco_results_pictures_and_a_video(workspace, cam):
     capture = cv2.VideoCapture(str(out / "detections.mp4"))
     assert capture.isOpened() and int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) == 3
     capture.release()
+    # --show-score: the pictures draw only the detections scoring at least it; the files keep every one
+    shown = workspace / "out-shown"
+    run_detect("--checkpoint", workspace / "multitask-omni.pt", "--input", workspace / "frames", "--calibration",
+               workspace / "calibration.yaml", "--out", shown, "--save-images", "--show-score", "1")
+    assert (shown / "detections.jsonl").read_text() == (out / "detections.jsonl").read_text()
+    frames = {Path(name).name: f for name, f in read_frames(workspace / "frames")}
+    camera = load_camera(workspace / "calibration.yaml")
+    for k, ln in enumerate(lines):
+        bare = draw_detections(frames[Path(ln["source"]).name], [d for d in ln["detections"] if d["score"] >= 1], camera)
+        drawn = cv2.imread(str(shown / "frames" / f"{k:06d}.jpg"))
+        assert np.abs(drawn.astype(int) - bare.astype(int)).mean() < 2  # JPEG's rounding: no outline drawn
+        if ln["detections"]:
+            full = cv2.imread(str(out / "frames" / f"{k:06d}.jpg"))
+            assert np.abs(full.astype(int) - bare.astype(int)).mean() > np.abs(drawn.astype(int) - bare.astype(int)).mean()
+    assert any(ln["detections"] for ln in lines)
 
 
 def test_read_frames_refuses_a_camera_that_is_not_there():
