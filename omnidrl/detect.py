@@ -173,9 +173,9 @@ class GridProposals:
         out = []
         for k, rho in enumerate(self.rings):
             beta = evenly_spaced_angles(n, (k % 2) * math.pi / n)
-            out.append(torch.stack((torch.full((n,), rho), beta.float(), torch.zeros(n), torch.full((n,), self.size[0]),
+            out.append(torch.stack((torch.full((n,), rho), beta, torch.zeros(n), torch.full((n,), self.size[0]),
                                     torch.full((n,), self.size[1])), -1))
-        return torch.cat(out).float()
+        return torch.cat(out)
 
 
 @dataclass
@@ -576,7 +576,8 @@ class Detector:
         kept_rects: list[list[Tensor]] = [[] for _ in range(b)]
         kept_areas: list[list[Tensor]] = [[] for _ in range(b)]
         active = torch.ones(b, dtype=torch.bool)  # frames still searched: the last round found someone new there
-        for r in range(self.rounds if self.search else 1):
+        rounds = self.rounds if self.search else 1  # the grid alone is proposed once
+        for r in range(rounds):
             live = active.nonzero().flatten()
             boxes, images, confidence, triggered = self._agent_proposals(env, live, r) if self.search else (None,) * 4
             if r == 0 and self.grid is not None:  # the grid's refined boxes join the first round's proposals
@@ -590,7 +591,7 @@ class Detector:
             if boxes is None or boxes.shape[0] == 0:
                 break
             # the own scores decide whether a frame is searched again: not needed in the last round
-            last = r + 1 >= (self.rounds if self.search else 1)
+            last = r + 1 >= rounds
             score, own = self._proposal_scores(env, boxes, images, confidence, need_own=self.continue_on == "own" and not last)
             if self.continue_on == "score":
                 own = score
@@ -600,12 +601,12 @@ class Detector:
                 if not keep.any():
                     break
             active = torch.zeros(b, dtype=torch.bool)
-            outlines = box_outline(self._iou_camera, boxes.to(torch.float64))  # (n, V, 2) pixels
+            boxes64 = boxes.to(torch.float64)
+            outlines = box_outline(self._iou_camera, boxes64)  # (n, V, 2) pixels
             rects = torch.cat((outlines.amin(1) - 2.0, outlines.amax(1) + 2.0), -1)  # (n, 4) u0, v0, u1, v1
             order = torch.argsort(-score, stable=True)
             rank = torch.empty_like(order)
             rank[order] = torch.arange(order.numel())
-            boxes64 = boxes.to(torch.float64)
             areas = box_outline_area(self._iou_camera, boxes64)  # the areas box_iou divides by
             kept_now: dict[int, Detection] = {}
             earlier = ([list(x) for x in kept_boxes], [list(x) for x in kept_rects], [list(x) for x in kept_areas])  # rounds before
@@ -620,7 +621,7 @@ class Detector:
                 s = float(score[i])
                 if s < self.min_score:
                     continue
-                img, box = int(images[i]), boxes[i].to(torch.float64)
+                img, box = int(images[i]), boxes64[i]
                 dup = [(iou, j) for j, iou in overlaps.get(i, ()) if (j < 0 or j in kept_now) and iou > self.merge_iou]
                 if dup:  # a duplicate of a detection kept before (j < 0: an earlier round's)
                     j = max(dup)[1]

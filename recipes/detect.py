@@ -161,8 +161,8 @@ def parse_args(argv) -> argparse.Namespace:
             p.error(f"--proposals {args.proposals}: grid boxes are refined where they lie: they need a --refiner")
         try:
             args.grid = GridProposals(tuple(args.grid_rings), args.grid_per_ring, tuple(args.grid_size), args.grid_iterations)
-        except ValueError as exc:
-            p.error(f"--grid-*: {exc}")
+        except ValueError as exc:  # GridProposals names its field first: rings, per_ring, size or iterations
+            p.error(f"--grid-{str(exc).split()[0].replace('_', '-')}: {exc}")
     return args
 
 
@@ -234,6 +234,9 @@ def main(argv=None) -> dict:
             rboxes = {Path(a.file_name).name: a for a in load_rbox_annotations(args.rbox_annotations)}
         with user_errors("--refiner: "):
             refiner = load_refiner(args.refiner, checkpoint, device=args.device, mirror=args.mirror)
+        if args.grid is not None and refiner is None:
+            sys.exit(f"error: --proposals {args.proposals}: grid boxes are refined where they lie, and this agent has no "
+                     "shipped refiner: give --refiner FILE (recipes/refine_boxes.py's refiner.pt)")
         verifier = None
         if args.verifier:
             with user_errors("--verifier: "):

@@ -762,3 +762,11 @@ def test_merging_measures_every_pair_that_could_be_a_duplicate(cam):
         assert found == want and len(want) > 5, merge_iou
         measured = sum(len(v) for v in got.values())
         assert measured < n * (n - 1) / 2  # and not every pair was measured
+
+
+def test_grid_proposals_of_an_agent_without_a_shipped_refiner_are_refused_naming_the_option(workspace):
+    out = workspace / "out-grid-no-refiner"
+    with pytest.raises(SystemExit, match="--proposals grid: .*give --refiner FILE"):
+        run_detect("--checkpoint", workspace / "multitask-omni.pt", "--input", workspace / "frames", "--calibration",
+                   workspace / "calibration.yaml", "--out", out, "--proposals", "grid")
+    assert not out.exists()  # refused before anything is written
