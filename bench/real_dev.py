@@ -1,7 +1,6 @@
 """An agent on real overhead-fisheye frames annotated with rotated boxes (CEPDOF-style), scored with AP50.
 
-    python bench/real_dev.py --checkpoint logs/multitask_ddqn-ceiling-s0/checkpoint.pt \\
-        --frames ../shared/real-dev/cepdof-lunch3
+    python bench/real_dev.py --checkpoint ceiling --frames ../shared/real-dev/cepdof-lunch3
 
 The folder holds ``images/``, ``annotations.json`` (rotated boxes ``[cx, cy, w, h, angle]``,
 see :mod:`omnidrl.rbox`) and, as no calibration ships with such data, ``calibration_estimate.json``
@@ -42,10 +41,11 @@ def main(argv=None) -> dict:
     p.add_argument("--max-steps", type=int, default=None, help="recipes/detect.py's --max-steps (default: its own)")
     p.add_argument("--retry-timeouts", action="store_true", help="recipes/detect.py's --retry-timeouts")
     p.add_argument("--mirror", action="store_true", help="recipes/detect.py's --mirror")
+    # left out, these are recipes/detect.py's defaults (a shipped agent's own settings where it has them)
     p.add_argument("--verifier", default=None, help="recipes/detect.py's --verifier")
-    p.add_argument("--verifier-weight", type=float, default=1.0, help="recipes/detect.py's --verifier-weight")
-    p.add_argument("--continue-on", choices=("own", "score"), default="own", help="recipes/detect.py's --continue-on")
-    p.add_argument("--proposals", choices=("agent", "grid", "both"), default="agent", help="recipes/detect.py's --proposals")
+    p.add_argument("--verifier-weight", type=float, default=None, help="recipes/detect.py's --verifier-weight")
+    p.add_argument("--continue-on", choices=("own", "score"), default=None, help="recipes/detect.py's --continue-on")
+    p.add_argument("--proposals", choices=("agent", "grid", "both"), default=None, help="recipes/detect.py's --proposals")
     p.add_argument("--start-rings", nargs="+", default=None, metavar="RHO", help="recipes/detect.py's --start-rings")
     p.add_argument("--draw", type=int, default=3, help="frames to draw with detections and annotations")
     p.add_argument("--out", default=None)
@@ -84,8 +84,10 @@ def main(argv=None) -> dict:
                            *(["--max-steps", str(args.max_steps)] if args.max_steps is not None else []),
                            *(["--start-rings", *args.start_rings] if args.start_rings else []),
                            *(["--retry-timeouts"] if args.retry_timeouts else []), *(["--mirror"] if args.mirror else []),
-                           *(["--verifier", args.verifier, "--verifier-weight", str(args.verifier_weight)] if args.verifier else []),
-                           "--continue-on", args.continue_on, "--proposals", args.proposals])
+                           *(["--verifier", args.verifier] if args.verifier else []),
+                           *(["--verifier-weight", str(args.verifier_weight)] if args.verifier_weight is not None else []),
+                           *(["--continue-on", args.continue_on] if args.continue_on else []),
+                           *(["--proposals", args.proposals] if args.proposals else [])])
     r = metrics["rbox"]
     print(f"{root.name}: {int(r['images'])} frames, {int(r['people'])} people: precision {r['precision']:.3f}, recall "
           f"{r['recall']:.3f}, AP50 {r['ap50']:.3f}, matched rotated-box IoU {r['matched_iou']:.3f} "
@@ -107,7 +109,7 @@ def main(argv=None) -> dict:
                "retry_timeouts": args.retry_timeouts, "mirror": args.mirror, "lens": args.lens, "fov": args.fov,
                "height": args.height, "size": args.size, "rounds": args.rounds,
                "checkpoint": args.checkpoint, "refiner": metrics.get("refiner"), "verifier": metrics.get("verifier"),
-               "verifier_weight": metrics.get("verifier_weight")}
+               "verifier_weight": metrics.get("verifier_weight"), "proposals": metrics.get("proposals")}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 

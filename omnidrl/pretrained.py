@@ -9,7 +9,11 @@ checkpoint, so ``recipes/detect.py --checkpoint`` takes a shipped agent's name o
     detector = Detector.from_checkpoint(pretrained_path("catadioptric"), camera)
 
 Every entry of :data:`PRETRAINED` names the command that trained it; ``omnidrl export
-CHECKPOINT OUT.pt`` writes the shipped file from that run's checkpoint.
+CHECKPOINT OUT.pt`` writes the shipped file from that run's checkpoint. An agent's entry may
+name the refiner and the box verifier that go with it (``--refiner auto``, ``--verifier auto``)
+and, under ``"detect"``, the settings ``recipes/detect.py`` uses with it unless told otherwise
+(:func:`detect_settings`): the ceiling agent's detector was chosen on renders, and a user
+should not have to copy its options from the README.
 """
 
 from __future__ import annotations
@@ -21,13 +25,13 @@ from typing import Any
 from .checkpoint import CheckpointError, load_checkpoint
 from .io import atomic_write
 
-__all__ = ["PRETRAINED", "DEFAULT_AGENT", "AGENTS_DIR", "pretrained_path", "resolve_checkpoint", "companion_refiner", "load_refiner",
-           "export_agent"]
+__all__ = ["PRETRAINED", "DEFAULT_AGENT", "AGENTS_DIR", "pretrained_path", "resolve_checkpoint", "shipped_name", "companion",
+           "companion_refiner", "detect_settings", "load_refiner", "load_verifier", "export_agent"]
 
 AGENTS_DIR = Path(__file__).resolve().parent / "agents"
 
 # name -> the file under omnidrl/agents/ and how it was made (README, "Shipped agents")
-PRETRAINED: dict[str, dict[str, str]] = {
+PRETRAINED: dict[str, dict[str, Any]] = {
     "catadioptric": {
         "file": "catadioptric.pt",
         "camera": "catadioptric (unified model) at robot height, looking up at its mirror",
@@ -40,6 +44,30 @@ PRETRAINED: dict[str, dict[str, str]] = {
         "camera": "the catadioptric camera's scenes (synth-921's train split); corrects any agent's world boxes",
         "command": "python recipes/refine_boxes.py --seed 0",
         "kind": "refiner",
+    },
+    "ceiling": {
+        "file": "ceiling.pt",
+        "camera": "fisheye on the ceiling (2.2-3.5 m) looking straight down, people standing and seated",
+        "command": "python recipes/multitask_ddqn.py --preset ceiling --seed 0",
+        "refiner": "ceiling-refiner",
+        "verifier": "ceiling-verifier",  # what recipes/detect.py --verifier auto adds to this agent
+        # recipes/detect.py's settings with this agent unless given (chosen on the ceiling renders, docs/results.md:
+        # "Proposals without a search: refined grid boxes"): its classifier and the verifier score refined grid boxes
+        "detect": {"proposals": "grid", "verifier_weight": 0.3, "show_score": 0.5},
+    },
+    "ceiling-refiner": {
+        "file": "ceiling-refiner.pt",
+        "camera": "the ceiling fisheyes' scenes, both looks (synth-ceiling, synth-ceiling-everyday)",
+        "command": "python recipes/refine_boxes.py --data synth-ceiling+synth-ceiling-everyday --samples 160000 "
+                   "--updates 24000 --seed 0",
+        "kind": "refiner",
+    },
+    # a box verifier (omnidrl.verify): detect.py --verifier ceiling-verifier
+    "ceiling-verifier": {
+        "file": "ceiling-verifier.pt",
+        "camera": "the ceiling fisheyes' scenes, both looks (synth-ceiling, synth-ceiling-everyday)",
+        "command": "python recipes/verify_boxes.py --data synth-ceiling+synth-ceiling-everyday --seed 0",
+        "kind": "verifier",
     },
 }
 DEFAULT_AGENT = "catadioptric"
@@ -67,35 +95,73 @@ def resolve_checkpoint(value: str | os.PathLike | None) -> Path:
     raise FileNotFoundError(f"checkpoint not found: {path} (nor is it a shipped agent: {', '.join(sorted(PRETRAINED))})")
 
 
-def companion_refiner(checkpoint: str | os.PathLike) -> Path | None:
-    """The shipped refiner that goes with ``checkpoint`` when it is a shipped agent that names one
-    (its :data:`PRETRAINED` entry's ``"refiner"``), else None (a user's own agent: no guess)."""
+def shipped_name(checkpoint: str | os.PathLike | None) -> str | None:
+    """The :data:`PRETRAINED` name of ``checkpoint`` (a shipped agent's name or its file; None: the default
+    agent), or None when it is a user's own file."""
+    if checkpoint is None:
+        return DEFAULT_AGENT
+    if str(checkpoint) in PRETRAINED and not Path(checkpoint).exists():
+        return str(checkpoint)
     path = Path(checkpoint).resolve()
-    for entry in PRETRAINED.values():
-        if "refiner" in entry and path == (AGENTS_DIR / entry["file"]).resolve():
-            return pretrained_path(entry["refiner"])
-    return None
+    return next((name for name, entry in PRETRAINED.items() if path == (AGENTS_DIR / entry["file"]).resolve()), None)
+
+
+def companion(checkpoint: str | os.PathLike | None, kind: str) -> Path | None:
+    """The shipped ``kind`` (``"refiner"`` or ``"verifier"``) that goes with ``checkpoint`` when it is a shipped
+    agent whose :data:`PRETRAINED` entry names one, else None (a user's own agent: no guess)."""
+    if kind not in ("refiner", "verifier"):
+        raise ValueError(f"kind must be 'refiner' or 'verifier', got {kind!r}")
+    name = shipped_name(checkpoint)
+    entry = PRETRAINED.get(name, {}) if name else {}
+    return pretrained_path(entry[kind]) if kind in entry else None
+
+
+def companion_refiner(checkpoint: str | os.PathLike) -> Path | None:
+    """:func:`companion` ``(checkpoint, "refiner")``."""
+    return companion(checkpoint, "refiner")
+
+
+def detect_settings(checkpoint: str | os.PathLike | None) -> dict[str, Any]:
+    """``recipes/detect.py``'s settings for a shipped agent (its entry's ``"detect"``: option names with ``_``
+    for ``-``), ``{}`` for the others and a user's own file."""
+    name = shipped_name(checkpoint)
+    return dict(PRETRAINED[name].get("detect", {})) if name else {}
+
+
+def _companion_file(choice: str | os.PathLike | None, checkpoint, kind: str) -> Path | None:
+    """The file a ``--refiner`` / ``--verifier`` value names (see :func:`load_refiner`), or None for none."""
+    if choice is None or str(choice) == "none":
+        return None
+    if str(choice) == "auto":
+        if checkpoint is None:
+            raise ValueError(f"'auto' is the {kind} shipped with a shipped agent: it needs the agent's checkpoint")
+        return companion(resolve_checkpoint(checkpoint), kind)
+    return resolve_checkpoint(choice)
 
 
 def load_refiner(choice: str | os.PathLike | None, checkpoint: str | os.PathLike | None = None, *, device="cpu",
                  iterations: int | None = None, mirror: bool = False):
     """The :class:`~omnidrl.refine.Refiner` a ``--refiner`` value names: ``"auto"`` the shipped refiner going with
-    the agent ``checkpoint`` (a file or a shipped agent's name; :func:`companion_refiner`: None for a user's own
+    the agent ``checkpoint`` (a file or a shipped agent's name; :func:`companion`: None for a user's own
     agent), ``"none"`` or None no refiner, else a refiner file or a shipped refiner's name
     (:func:`resolve_checkpoint`). ``iterations``: the refiner's own setting unless given; ``mirror``: see
     :class:`~omnidrl.refine.Refiner`. A missing file is a
     :class:`FileNotFoundError`, a bad one a ``ValueError`` naming it; so is ``"auto"`` without a checkpoint."""
     from .refine import Refiner
 
-    if choice is None or str(choice) == "none":
-        return None
-    if str(choice) == "auto":
-        if checkpoint is None:
-            raise ValueError("'auto' is the refiner shipped with a shipped agent: it needs the agent's checkpoint")
-        path = companion_refiner(resolve_checkpoint(checkpoint))
-    else:
-        path = resolve_checkpoint(choice)
+    path = _companion_file(choice, checkpoint, "refiner")
     return None if path is None else Refiner.load(path, iterations=iterations, mirror=mirror, device=device)
+
+
+def load_verifier(choice: str | os.PathLike | None, checkpoint: str | os.PathLike | None = None, *, device="cpu",
+                  mirror: bool = False):
+    """The :class:`~omnidrl.verify.Verifier` a ``--verifier`` value names, read as :func:`load_refiner` reads
+    ``--refiner``: ``"auto"`` the verifier shipped with the agent ``checkpoint`` (None for the others),
+    ``"none"`` or None none, else a verifier file or a shipped verifier's name."""
+    from .verify import Verifier
+
+    path = _companion_file(choice, checkpoint, "verifier")
+    return None if path is None else Verifier.load(path, mirror=mirror, device=device)
 
 
 def export_agent(checkpoint: str | os.PathLike, out: str | os.PathLike, *, overwrite: bool = False,

@@ -36,8 +36,7 @@ from omnidrl.evaluation import multi_person_metrics
 from omnidrl.geometry import box_iou
 from omnidrl.logging import RerunLogger, detection_blueprint
 from omnidrl.ocam import load_camera
-from omnidrl.pretrained import DEFAULT_AGENT, PRETRAINED, load_refiner, resolve_checkpoint
-from omnidrl.verify import Verifier
+from omnidrl.pretrained import DEFAULT_AGENT, PRETRAINED, detect_settings, load_refiner, load_verifier, resolve_checkpoint, shipped_name
 from omnidrl.rbox import load_rbox_annotations, score_against_rboxes
 from omnidrl.run import check_writable_folder
 from omnidrl.io import write_json
@@ -46,7 +45,9 @@ from omnidrl.io import write_json
 def parse_args(argv) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--checkpoint", default=None, help="checkpoint.pt of a world-box agent (multitask_ddqn.py, ddqn.py) or "
-                   f"the name of a shipped agent ({', '.join(sorted(PRETRAINED))}); default: the shipped {DEFAULT_AGENT!r} agent")
+                   f"the name of a shipped agent ({', '.join(sorted(PRETRAINED))}); default: the shipped {DEFAULT_AGENT!r} agent. "
+                   "A shipped agent may bring its own defaults for the options below (the 'ceiling' agent: --proposals grid "
+                   "--verifier-weight 0.3 --show-score 0.5); an option given replaces its setting")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--input", help="an image, a folder of images, a video file, a camera (0, 1, ...) or a stream URL")
     src.add_argument("--data", help="a dataset (built-in name or folder): detect on its images and score against its people")
@@ -94,8 +95,10 @@ def parse_args(argv) -> argparse.Namespace:
     p.add_argument("--retry-timeouts", action="store_true",
                    help="a run that ran out of steps without triggering is refined (needs a refiner) and searched again "
                         "from its refined box; a trigger there proposes its box")
-    p.add_argument("--verifier", default=None, help="a box verifier (recipes/verify_boxes.py's verifier.pt) scoring every "
-                   "detection (after the refiner) in place of the agent's classifier; the classifier still selects the starts")
+    p.add_argument("--verifier", default="auto", help="a box verifier (recipes/verify_boxes.py's verifier.pt, or a shipped "
+                   "one's name) scoring every detection (after the refiner) with or in place of the agent's classifier; the "
+                   "classifier still selects the starts. 'auto' (default): the shipped verifier of a shipped agent that has "
+                   "one, none for other agents; 'none': no verifier")
     p.add_argument("--verifier-weight", type=float, default=1.0, metavar="W",
                    help="with --verifier: a detection scores P_agent^(1-W) * P_verifier^W (1: the verifier's alone)")
     p.add_argument("--mirror", action="store_true",
@@ -121,6 +124,10 @@ def parse_args(argv) -> argparse.Namespace:
     p.add_argument("--rerun-connect", default=None, metavar="URL", help="also stream to a running Rerun viewer")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
+    args.agent_settings = detect_settings(args.checkpoint)  # a shipped agent's own defaults, {} for the others
+    if args.agent_settings:
+        p.set_defaults(**args.agent_settings)
+        args = argparse.Namespace(**vars(p.parse_args(argv)), agent_settings=args.agent_settings)
     if args.input and not args.calibration:
         p.error("--input needs --calibration (the camera's calibration file)")
     if args.batch is None:
@@ -149,8 +156,10 @@ def parse_args(argv) -> argparse.Namespace:
         p.error(f"--show-score must be in [0, 1], got {args.show_score}")
     if not (0.0 <= args.verifier_weight <= 1.0):
         p.error(f"--verifier-weight must be in [0, 1], got {args.verifier_weight}")
-    if args.verifier_weight != 1.0 and not args.verifier:
-        p.error("--verifier-weight weighs a verifier's score: it needs --verifier")
+    no_verifier = args.verifier == "none" or (
+        args.verifier == "auto" and "verifier" not in PRETRAINED.get(shipped_name(args.checkpoint), {}))
+    if no_verifier and args.verifier_weight != 1.0 and args.verifier_weight != args.agent_settings.get("verifier_weight"):
+        p.error("--verifier-weight weighs a verifier's score: it needs --verifier (this agent ships none for 'auto')")
     args.grid = None
     grid_given = [f"--grid-{n.replace('_', '-')}" for n, default in (("rings", list(GridProposals.rings)), ("per_ring", GridProposals.per_ring),
                   ("size", list(GridProposals.size)), ("iterations", GridProposals.iterations)) if getattr(args, f"grid_{n}") != default]
@@ -237,10 +246,14 @@ def main(argv=None) -> dict:
         if args.grid is not None and refiner is None:
             sys.exit(f"error: --proposals {args.proposals}: grid boxes are refined where they lie, and this agent has no "
                      "shipped refiner: give --refiner FILE (recipes/refine_boxes.py's refiner.pt)")
-        verifier = None
-        if args.verifier:
-            with user_errors("--verifier: "):
-                verifier = Verifier.load(args.verifier, device=args.device, mirror=args.mirror)
+        with user_errors("--verifier: "):
+            verifier = load_verifier(args.verifier, checkpoint, device=args.device, mirror=args.mirror)
+        if verifier is None:
+            args.verifier_weight = 1.0  # (a shipped agent's weight, with its verifier turned off: parse_args refuses a weight given)
+        if args.agent_settings:
+            given = " ".join(f"--{k.replace('_', '-')} {getattr(args, k)}" for k in args.agent_settings)
+            print(f"the shipped agent {Path(checkpoint).stem!r} brings its own settings (an option given replaces one): "
+                  f"{given}", file=sys.stderr)
         search_cameras = [c.scaled(args.scale) if args.scale != 1 else c for c in cameras]
         # one detector per camera (a dataset may have a calibration per image), all with the checkpoint's agent
         detectors = [Detector.from_checkpoint(checkpoint, c, device=args.device, rounds=args.rounds, max_steps=args.max_steps,

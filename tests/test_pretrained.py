@@ -103,6 +103,24 @@ def test_checkpoint_values_name_files_or_shipped_agents(trained, tmp_path):
 
 AGENTS = sorted(n for n, entry in PRETRAINED.items() if entry.get("kind", "agent") == "agent")
 REFINERS = sorted(n for n, entry in PRETRAINED.items() if entry.get("kind") == "refiner")
+VERIFIERS = sorted(n for n, entry in PRETRAINED.items() if entry.get("kind") == "verifier")
+
+
+def rendered_scenes(name: str, count: int, seed: int, num_people=(2, 4)):
+    """A camera and ``count`` scenes like those the shipped model ``name`` trained on (the first built-in its run
+    names: its camera kind, ranges and scene settings), from seeds far from the datasets'."""
+    from omnidrl.data.dataset import BUILTIN_DATASETS, sample_fisheye_camera
+    from omnidrl.data.render import RenderConfig, SceneRenderer, ceiling_fields, synthetic_camera
+
+    spec = BUILTIN_DATASETS[torch.load(pretrained_path(name), weights_only=True)["run"]["data"].split("+")[0]]
+    if spec.camera == "fisheye":
+        camera, drawn = sample_fisheye_camera(spec.image_size, seed, **dict(spec.camera_params))
+        config = RenderConfig.randomised(image_size=spec.image_size, **{**ceiling_fields(drawn["height"], drawn["fov_deg"]),
+                                                                         **dict(spec.render), "num_people": num_people})
+    else:
+        camera, config = synthetic_camera(), RenderConfig()
+    renderer = SceneRenderer(camera, config)
+    return camera, [renderer.render(seed + k) for k in range(count)]
 
 
 @pytest.mark.parametrize("name", AGENTS)
@@ -163,13 +181,53 @@ def test_detect_with_the_shipped_agent_finds_rendered_people(tmp_path):
 
 
 def test_companion_refiners_are_shipped_refiners_and_only_for_shipped_agents(trained):
-    from omnidrl.pretrained import companion_refiner
+    from omnidrl.pretrained import companion, companion_refiner
 
     for name, entry in PRETRAINED.items():
-        if "refiner" in entry:
-            assert PRETRAINED[entry["refiner"]]["kind"] == "refiner"
-            assert companion_refiner(pretrained_path(name)) == pretrained_path(entry["refiner"])
-    assert companion_refiner(trained) is None  # a user's own agent: no guess
+        for kind in ("refiner", "verifier"):
+            if kind in entry:
+                assert PRETRAINED[entry[kind]]["kind"] == kind
+                assert companion(pretrained_path(name), kind) == companion(name, kind) == pretrained_path(entry[kind])
+            else:
+                assert companion(name, kind) is None
+    assert companion_refiner(DEFAULT_AGENT) == pretrained_path(PRETRAINED[DEFAULT_AGENT]["refiner"])
+    assert companion_refiner(trained) is None and companion(trained / "checkpoint.pt", "verifier") is None  # no guess
+    with pytest.raises(ValueError, match="kind must be"):
+        companion(DEFAULT_AGENT, "agent")
+
+
+def test_shipped_detect_settings_are_detect_options_and_load_verifiers(trained, tmp_path):
+    """An agent's "detect" entry holds only options recipes/detect.py has, at values it accepts; --verifier's
+    values read as --refiner's: 'auto' (the agent's own, none for the others), 'none', a name, a file."""
+    from omnidrl.pretrained import detect_settings, load_verifier
+
+    sys.path.insert(0, str(REPO / "recipes"))
+    try:
+        import detect as recipe
+    finally:
+        sys.path.pop(0)
+    base = ["--input", "frames/", "--calibration", "calib.yaml"]
+    plain = recipe.parse_args(base + ["--checkpoint", str(trained / "checkpoint.pt")])
+    for name, entry in PRETRAINED.items():
+        settings = entry.get("detect", {})
+        assert detect_settings(name) == detect_settings(pretrained_path(name)) == settings
+        assert set(settings) <= set(vars(plain)), f"{name}: {set(settings) - set(vars(plain))} are not detect.py options"
+        if settings:
+            args = recipe.parse_args(base + ["--checkpoint", name])
+            assert {k: getattr(args, k) for k in settings} == settings
+    assert detect_settings(trained / "checkpoint.pt") == {} and detect_settings(None) == PRETRAINED[DEFAULT_AGENT].get("detect", {})
+    for name in VERIFIERS:
+        v = load_verifier(name)
+        assert v.path == pretrained_path(name)
+        assert torch.equal(next(v.net.parameters()), next(load_verifier(pretrained_path(name)).net.parameters()))
+    for name, entry in PRETRAINED.items():
+        if "verifier" in entry:
+            assert load_verifier("auto", name).path == pretrained_path(entry["verifier"])
+    assert load_verifier("auto", trained / "checkpoint.pt") is None and load_verifier("none") is None and load_verifier(None) is None
+    with pytest.raises(FileNotFoundError, match="absent.pt"):
+        load_verifier(tmp_path / "absent.pt")
+    with pytest.raises(ValueError, match="not a box verifier"):
+        load_verifier(pretrained_path(REFINERS[0]))
 
 
 def test_load_refiner_reads_every_refiner_choice(trained, tmp_path):
@@ -195,8 +253,7 @@ def test_load_refiner_reads_every_refiner_choice(trained, tmp_path):
 
 @pytest.mark.parametrize("name", REFINERS)
 def test_the_shipped_refiner_brings_boxes_closer_to_rendered_people(name):
-    """Boxes drawn around the people of scenes it never saw (the renderer's truth): refined, they sit nearer."""
-    from omnidrl.data.render import RenderConfig, SceneRenderer, synthetic_camera
+    """Boxes drawn around the people of scenes it never saw, of its camera (the renderer's truth): refined, they sit nearer."""
     from omnidrl.geometry import box_iou
     from omnidrl.refine import Refiner, RefineSettings, perturb_boxes
 
@@ -204,11 +261,9 @@ def test_the_shipped_refiner_brings_boxes_closer_to_rendered_people(name):
     raw = torch.load(path, weights_only=True)
     assert raw["network"]["class"] == "omnidrl.refine:BoxRefiner" and path.stat().st_size < 4 * 2**20
     assert f"--seed {raw['run']['seed']}" in PRETRAINED[name]["command"] and raw["run"]["recipe"] == "refine_boxes"
-    camera = synthetic_camera()
-    renderer = SceneRenderer(camera, RenderConfig())
+    camera, scenes = rendered_scenes(name, 4, 20_000_000)
     images, boxes, owner = [], [], []
-    for k in range(4):  # seeds far from synth-921's
-        scene = renderer.render(20_000_000 + k)
+    for k, scene in enumerate(scenes):
         images.append(scene.image)
         for p in scene.people:
             boxes.append(p.box)
@@ -223,3 +278,97 @@ def test_the_shipped_refiner_brings_boxes_closer_to_rendered_people(name):
                                  for i in range(len(b))])
     assert iou(refined).mean() > iou(start).mean() + 0.1
     assert (refined[:, 0] - truth[:, 0]).abs().mean() < 0.6 * (start[:, 0] - truth[:, 0]).abs().mean()
+
+
+@pytest.mark.parametrize("name", VERIFIERS)
+def test_the_shipped_verifier_tells_boxes_on_people_from_boxes_on_nobody(name):
+    """Scenes of its camera it never saw: the renderer's people's boxes against boxes of a person's size that overlap
+    nobody; the verifier ranks the first above the second (ROC AUC counted pair by pair here)."""
+    from omnidrl.geometry import box_iou
+    from omnidrl.verify import Verifier
+
+    path = pretrained_path(name)
+    raw = torch.load(path, weights_only=True)
+    assert raw["network"]["class"] == "omnidrl.verify:BoxVerifier" and path.stat().st_size < 4 * 2**20
+    assert f"--seed {raw['run']['seed']}" in PRETRAINED[name]["command"] and raw["run"]["recipe"] == "verify_boxes"
+    assert f"--data {raw['run']['data']}" in PRETRAINED[name]["command"]
+    camera, scenes = rendered_scenes(name, 4, 30_000_000)
+    g = torch.Generator().manual_seed(0)
+    on, off, on_img, off_img = [], [], [], []
+    cam64 = camera.to(dtype=torch.float64)
+    for k, scene in enumerate(scenes):
+        people = torch.tensor([p.box for p in scene.people], dtype=torch.float64)
+        on += people.tolist()
+        on_img += [k] * len(people)
+        cand = torch.stack([0.6 + 3.0 * torch.rand(64, generator=g, dtype=torch.float64),
+                            (torch.rand(64, generator=g, dtype=torch.float64) * 2 - 1) * torch.pi, torch.zeros(64, dtype=torch.float64),
+                            torch.full((64,), 0.6, dtype=torch.float64), torch.full((64,), 1.6, dtype=torch.float64)], -1)
+        nobody = cand[box_iou(cam64, cand[:, None], people[None]).max(1).values < 0.05][:12]
+        off += nobody.tolist()
+        off_img += [k] * len(nobody)
+    images = torch.stack([s.image for s in scenes])
+    env = OmniDetectionEnv(camera, images, torch.zeros(len(images), 1, 5), torch.zeros(len(images), 1, dtype=torch.bool),
+                           mode="eval", num_envs=1)
+    verifier = Verifier.load(path)
+    p_on = verifier.score(env, torch.tensor(on, dtype=torch.float32), torch.tensor(on_img))
+    p_off = verifier.score(env, torch.tensor(off, dtype=torch.float32), torch.tensor(off_img))
+    assert len(p_on) >= 8 and len(p_off) >= 24
+    auc = ((p_on[:, None] > p_off[None]).double() + 0.5 * (p_on[:, None] == p_off[None]).double()).mean()
+    assert auc > 0.8, f"{name}: ROC AUC {auc:.3f} on boxes of rendered people against boxes on nobody"
+
+
+def test_detect_with_the_shipped_ceiling_agent_uses_its_settings_unless_told_otherwise(tmp_path, capsys):
+    """A user's first command on a ceiling fisheye: frames and an OCamCalib calibration, --checkpoint ceiling. It
+    brings its refiner, its verifier and its detector's settings (said on stderr), finds the rendered people, and
+    each option given replaces one of its settings."""
+    import cv2
+
+    from omnidrl.geometry import box_iou
+    from omnidrl.ocam import save_ocam_calibration
+
+    entry = PRETRAINED["ceiling"]
+    camera, scenes = rendered_scenes("ceiling", 2, 40_000_000)
+    save_ocam_calibration(tmp_path / "calib_results.txt", camera)
+    (tmp_path / "frames").mkdir()
+    for k, scene in enumerate(scenes):
+        cv2.imwrite(str(tmp_path / "frames" / f"{k}.png"), cv2.cvtColor(scene.image.permute(1, 2, 0).numpy(), cv2.COLOR_RGB2BGR))
+    sys.path.insert(0, str(REPO / "recipes"))
+    try:
+        import detect as recipe
+    finally:
+        sys.path.pop(0)
+    base = ["--checkpoint", "ceiling", "--input", str(tmp_path / "frames"), "--calibration", str(tmp_path / "calib_results.txt"),
+            "--no-progress", "--no-record", "--threads", "1"]
+    capsys.readouterr()
+    metrics = recipe.main(base + ["--out", str(tmp_path / "own")])
+    err = capsys.readouterr().err
+    assert "the shipped agent 'ceiling' brings its own settings" in err
+    for key, value in entry["detect"].items():
+        assert f"--{key.replace('_', '-')} {value}" in err
+    assert metrics["proposals"] == entry["detect"]["proposals"] == "grid"
+    assert metrics["verifier"] == str(pretrained_path(entry["verifier"]))
+    assert metrics["refiner"] == str(pretrained_path(entry["refiner"]))
+    assert metrics["verifier_weight"] == entry["detect"]["verifier_weight"]
+    lines = sorted((json.loads(x) for x in (tmp_path / "own" / "detections.jsonl").read_text().splitlines()), key=lambda ln: ln["frame"])
+    found = people = 0
+    cam64 = camera.to(dtype=torch.float64)
+    for line, scene in zip(lines, scenes):
+        truth = torch.tensor([p.box for p in scene.people], dtype=torch.float64)
+        boxes = torch.tensor([[d["rho"], d["beta"], d.get("z", 0.0), d["width"], d["height"]] for d in line["detections"]],
+                             dtype=torch.float64).reshape(-1, 5)
+        people += len(truth)
+        if len(boxes):
+            found += int((box_iou(cam64, boxes[:, None], truth[None]).max(0).values >= 0.5).sum())
+    assert people >= 4 and found >= people / 2, f"the ceiling agent found {found} of {people} rendered people"
+    # options given replace its settings: its own search, no verifier (and so no weight), the catadioptric refiner
+    mine = recipe.main(base + ["--out", str(tmp_path / "mine"), "--proposals", "agent", "--verifier", "none",
+                               "--refiner", "catadioptric-refiner", "--images", "1"])
+    assert mine["proposals"] == "agent" and mine["verifier"] is None and mine["verifier_weight"] == 1.0
+    assert mine["refiner"] == str(pretrained_path("catadioptric-refiner"))
+    weighed = recipe.main(base + ["--out", str(tmp_path / "weighed"), "--verifier-weight", "0.6", "--images", "1"])
+    assert weighed["verifier_weight"] == 0.6 and weighed["verifier"] == str(pretrained_path(entry["verifier"]))
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        recipe.main(base + ["--out", str(tmp_path / "bad"), "--verifier", "none", "--verifier-weight", "0.6"])
+    assert "--verifier-weight weighs a verifier's score: it needs --verifier" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
