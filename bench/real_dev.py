@@ -7,7 +7,8 @@ see :mod:`omnidrl.rbox`) and, as no calibration ships with such data, ``calibrat
 with the image circle (``default``: ``cx``, ``cy``, ``r``). The camera is modelled from that circle
 (:func:`omnidrl.lenses.image_circle_camera`: ``--lens`` law, ``--fov`` across the circle) at
 ``--height`` metres, and ``recipes/detect.py`` runs on the frames resized to ``--size`` pixels
-with ``--rbox-annotations``. Prints precision, recall, AP50 and the matched rotated-box IoU, and
+with ``--rbox-annotations``; any option not named below goes to ``recipes/detect.py`` as it is
+(``--grid-iterations 4``, ``--show-score 0.7``, ...). Prints precision, recall, AP50 and the matched rotated-box IoU, and
 with ``--draw N`` writes N frames with the detections (red) and the annotations (green) to the
 output folder. Everything it writes goes to ``--out`` (default ``logs/real-dev/<name>``): the frames'
 licence may not allow copying them, so nothing here is meant to be committed.
@@ -50,7 +51,7 @@ def main(argv=None) -> dict:
     p.add_argument("--draw", type=int, default=3, help="frames to draw with detections and annotations")
     p.add_argument("--out", default=None)
     p.add_argument("--threads", type=int, default=1)
-    args = p.parse_args(argv)
+    args, passed = p.parse_known_args(argv)  # the options not named here go to recipes/detect.py as they are
 
     import cv2
 
@@ -87,7 +88,7 @@ def main(argv=None) -> dict:
                            *(["--verifier", args.verifier] if args.verifier else []),
                            *(["--verifier-weight", str(args.verifier_weight)] if args.verifier_weight is not None else []),
                            *(["--continue-on", args.continue_on] if args.continue_on else []),
-                           *(["--proposals", args.proposals] if args.proposals else [])])
+                           *(["--proposals", args.proposals] if args.proposals else []), *passed])
     r = metrics["rbox"]
     print(f"{root.name}: {int(r['images'])} frames, {int(r['people'])} people: precision {r['precision']:.3f}, recall "
           f"{r['recall']:.3f}, AP50 {r['ap50']:.3f}, matched rotated-box IoU {r['matched_iou']:.3f} "
