@@ -8,8 +8,9 @@ Scenes of the default renderer (the robot's catadioptric camera, 640 Ã— 640, 2â€
 furniture so that the people fit) with exactly N people each, seeds of their own (not any
 dataset's). Every frame is searched by :class:`omnidrl.detect.Detector` with each budget of
 ``--rounds`` (a frame is searched again while its last round found someone new), one torch
-thread, frames in batches of ``--batch``, with ``recipes/detect.py``'s defaults otherwise (the
-shipped refiner of a shipped agent, three rings of starts, three slots a frame). People seen less than ``--min-visible`` (hidden by
+thread, frames in batches of ``--batch``, as ``recipes/detect.py --proposals agent --refiner auto
+--verifier none`` runs the agent's search otherwise (the shipped refiner of a shipped agent, three rings of
+starts, three slots a frame). People seen less than ``--min-visible`` (hidden by
 others or by furniture) are left out of the truth, so a detection of one counts as a false
 positive: a conservative reading of precision. Prints a Markdown table and writes it with the
 raw numbers to ``--out``.

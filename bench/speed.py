@@ -4,7 +4,8 @@
     python bench/speed.py --quick                                           # a check that it runs
     python bench/speed.py --checkpoint catadioptric --detect-only --images 48  # detection speed and its overhead
 
-0. **Detection** as ``recipes/detect.py`` runs it (the shipped agent by name, or a checkpoint):
+0. **Detection** by the agent's search as ``recipes/detect.py --proposals agent --refiner auto --verifier none``
+   runs it (the shipped agent by name, or a checkpoint):
    frames/s, network evaluations per frame, the time spent inside the networks' own forward
    passes for those evaluations (the modules' ``forward`` and ``classify``, the refiner's
    ``forward``), the time of the policy's and classifier's calls as made (with their input handling) and
@@ -125,7 +126,7 @@ def time_forward(module: torch.nn.Module) -> dict:
 
 
 def detection_rate(scenes: Scenes, checkpoint, crop_grid: int, batch: int | None = None, crop_backend: str = "auto") -> dict:
-    """``recipes/detect.py``'s search (:class:`omnidrl.detect.Detector`, its defaults) over the scenes: frames/s,
+    """``recipes/detect.py``'s agent search (:class:`omnidrl.detect.Detector`, its defaults; ``--proposals agent``) over the scenes: frames/s,
     network evaluations per frame, and the overhead: the search's time over the time spent inside the networks'
     own forward passes (the Q-network's ``forward``, its ``classify`` and the refiner's ``forward``) for the same
     evaluations; also the time of the policy's Q-values, the classifier and the refiner as the search calls them

@@ -36,7 +36,12 @@ PRETRAINED: dict[str, dict[str, Any]] = {
         "file": "catadioptric.pt",
         "camera": "catadioptric (unified model) at robot height, looking up at its mirror",
         "command": "python recipes/multitask_ddqn.py --preset quick --set augment=photometric --seed 0",
-        "refiner": "catadioptric-refiner",  # what recipes/detect.py --refiner auto adds to this agent
+        "refiner": "catadioptric-refiner",  # what --refiner auto adds to this agent (evaluate.py; detect.py's below)
+        # recipes/detect.py's settings with this agent unless given (docs/results.md, "One detector for both cameras"):
+        # its classifier scores grid boxes refined by the ceiling refiner, with the ceiling verifier, both trained on
+        # randomised scenes: the same AP50 on synth-multi as its search, more on scenes it never saw, 8x slower
+        "detect": {"proposals": "grid", "refiner": "ceiling-refiner", "verifier": "ceiling-verifier",
+                   "verifier_weight": 0.3, "show_score": 0.7},
     },
     # a box refiner (omnidrl.refine), not an agent: evaluate.py / detect.py --refiner catadioptric-refiner
     "catadioptric-refiner": {

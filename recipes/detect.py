@@ -46,8 +46,10 @@ def parse_args(argv) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--checkpoint", default=None, help="checkpoint.pt of a world-box agent (multitask_ddqn.py, ddqn.py) or "
                    f"the name of a shipped agent ({', '.join(sorted(PRETRAINED))}); default: the shipped {DEFAULT_AGENT!r} agent. "
-                   "A shipped agent may bring its own defaults for the options below (the 'ceiling' agent: --proposals grid "
-                   "--verifier-weight 0.3 --show-score 0.5); an option given replaces its setting")
+                   "A shipped agent may bring its own defaults for the options below (both shipped agents: --proposals grid "
+                   "--refiner ceiling-refiner --verifier ceiling-verifier --verifier-weight 0.3, and a --show-score); an option "
+                   "given replaces its setting ('--proposals agent --refiner auto --verifier none': the agent's own search, "
+                   "8x as fast)")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--input", help="an image, a folder of images, a video file, a camera (0, 1, ...) or a stream URL")
     src.add_argument("--data", help="a dataset (built-in name or folder): detect on its images and score against its people")

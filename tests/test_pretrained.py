@@ -160,24 +160,35 @@ def test_detect_with_the_shipped_agent_finds_rendered_people(tmp_path):
         import detect as recipe
     finally:
         sys.path.pop(0)
-    recipe.main(["--input", str(tmp_path / "frames"), "--calibration", str(tmp_path / "calibration.yaml"),
-                 "--out", str(tmp_path / "out"), "--no-progress", "--no-record", "--threads", "1"])
-    lines = [json.loads(line) for line in (tmp_path / "out" / "detections.jsonl").read_text().splitlines()]
-    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    base = ["--input", str(tmp_path / "frames"), "--calibration", str(tmp_path / "calibration.yaml"), "--no-progress",
+            "--no-record", "--threads", "1"]
+    settings = PRETRAINED[DEFAULT_AGENT].get("detect", {})
+
+    def found(out: Path) -> int:
+        lines = [json.loads(line) for line in (out / "detections.jsonl").read_text().splitlines()]
+        n = 0
+        for line, people in zip(sorted(lines, key=lambda ln: ln["frame"]), truth):
+            boxes = torch.tensor([[d["rho"], d["beta"], d.get("z", 0.0), d["width"], d["height"]] for d in line["detections"]],
+                                 dtype=torch.float64).reshape(-1, 5)
+            if len(boxes):
+                iou = box_iou(camera.to("cpu", torch.float64), boxes[:, None], people[None])
+                n += int((iou.max(0).values >= 0.5).any())
+        return n
+
+    metrics = recipe.main(base + ["--out", str(tmp_path / "out")])
     assert metrics["checkpoint"] == str(pretrained_path())
-    # the defaults: the shipped agent's own refiner, and rings of starts at 1, 2 and 3 times its training start distance
-    assert metrics["refiner"] == str(pretrained_path(PRETRAINED[DEFAULT_AGENT]["refiner"]))
+    # the defaults: the shipped agent's own detector settings, its refiner and verifier among them
+    assert metrics["proposals"] == settings.get("proposals", "agent")
+    assert metrics["refiner"] == str(pretrained_path(settings.get("refiner", PRETRAINED[DEFAULT_AGENT]["refiner"])))
+    assert metrics["verifier"] == (str(pretrained_path(settings["verifier"])) if "verifier" in settings else None)
+    assert found(tmp_path / "out") >= 4, "the shipped agent's detector found fewer than 4 of 6 rendered people"
+    # its own search (the fast mode): its companion refiner, rings of starts at 1, 2 and 3 times its training start distance
+    fast = recipe.main(base + ["--out", str(tmp_path / "fast"), "--proposals", "agent", "--refiner", "auto", "--verifier", "none"])
+    assert fast["refiner"] == str(pretrained_path(PRETRAINED[DEFAULT_AGENT]["refiner"])) and fast["verifier"] is None
     rho0 = torch.load(pretrained_path(), weights_only=True)["config"]["env"]["start_rho"]
     rho0 = float(rho0[0] if isinstance(rho0, (list, tuple)) else rho0)
-    assert metrics["start_rings"] == pytest.approx([rho0, 2 * rho0, 3 * rho0])
-    found = 0
-    for line, people in zip(sorted(lines, key=lambda ln: ln["frame"]), truth):
-        boxes = torch.tensor([[d["rho"], d["beta"], d.get("z", 0.0), d["width"], d["height"]] for d in line["detections"]],
-                             dtype=torch.float64).reshape(-1, 5)
-        if len(boxes):
-            iou = box_iou(camera.to("cpu", torch.float64), boxes[:, None], people[None])
-            found += int((iou.max(0).values >= 0.5).any())
-    assert found >= 4, f"the shipped agent found {found} of 6 rendered people"
+    assert fast["start_rings"] == pytest.approx([rho0, 2 * rho0, 3 * rho0])
+    assert found(tmp_path / "fast") >= 4, "the shipped agent's search found fewer than 4 of 6 rendered people"
 
 
 def test_companion_refiners_are_shipped_refiners_and_only_for_shipped_agents(trained):
