@@ -47,7 +47,7 @@ PRETRAINED: dict[str, dict[str, Any]] = {
     "catadioptric-refiner": {
         "file": "catadioptric-refiner.pt",
         "camera": "the catadioptric camera's scenes (synth-921's train split); corrects any agent's world boxes",
-        "command": "python recipes/refine_boxes.py --seed 0",
+        "command": "python recipes/refine_boxes.py --samples 80000 --updates 12000 --seed 0",
         "kind": "refiner",
     },
     "ceiling": {
