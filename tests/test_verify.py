@@ -375,7 +375,9 @@ def test_the_verify_recipe_and_detect_with_its_verifier(tmp_path, write_tiny_dat
         import detect
     finally:
         sys.path.pop(0)
-    base = ["--checkpoint", "catadioptric", "--data", data, "--rounds", "1", "--max-steps", "5", "--no-record", "--no-progress"]
+    # the shipped agent's search with its own refiner, not its detector's settings (each option given replaces one)
+    base = ["--checkpoint", "catadioptric", "--data", data, "--rounds", "1", "--max-steps", "5", "--no-record", "--no-progress",
+            "--proposals", "agent", "--refiner", "auto", "--verifier", "none", "--verifier-weight", "1"]
     m = detect.main(base + ["--verifier", str(tmp_path / "ver" / "verifier.pt"), "--out", str(tmp_path / "det")])
     assert m["verifier"] == str(tmp_path / "ver" / "verifier.pt") and m["verifier_weight"] == 1.0
     lines = [json.loads(x) for x in (tmp_path / "det" / "detections.jsonl").read_text().splitlines()]
