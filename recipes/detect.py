@@ -165,6 +165,10 @@ def parse_args(argv) -> argparse.Namespace:
     args.grid = None
     grid_given = [f"--grid-{n.replace('_', '-')}" for n, default in (("rings", list(GridProposals.rings)), ("per_ring", GridProposals.per_ring),
                   ("size", list(GridProposals.size)), ("iterations", GridProposals.iterations)) if getattr(args, f"grid_{n}") != default]
+    search_given = [name for name, given in (("--accept-timeouts", args.accept_timeouts is not None),
+                                             ("--retry-timeouts", args.retry_timeouts)) if given]
+    if search_given and args.proposals == "grid":  # (the shipped agents' default) no run of the agent to apply them to
+        p.error(f"{', '.join(search_given)} change the agent's runs: they need --proposals agent or both (now grid)")
     if grid_given and args.proposals == "agent":
         p.error(f"{', '.join(grid_given)} set the grid's proposals: they need --proposals grid or both")
     if args.proposals != "agent":
