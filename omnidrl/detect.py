@@ -44,6 +44,10 @@ the world box ``(ρ, β, z, w, h)`` (see :mod:`omnidrl.geometry`), the floor pos
 ``x = ρ cos β, y = ρ sin β`` of the person's feet, the score and the closed image outline in
 pixels (:func:`omnidrl.geometry.box_outline`).
 
+Two ways to build one from an agent: :meth:`Detector.for_agent` builds what ``recipes/detect.py`` builds
+with no option given (a shipped agent with its refiner, verifier and settings; runs of
+:data:`DETECT_MAX_STEPS`), :meth:`Detector.from_checkpoint` the agent's search alone, as trained.
+
 :func:`read_frames` reads an image file, a folder of images or a video file with OpenCV.
 """
 
@@ -70,6 +74,7 @@ from .geometry import box_iou, box_mask_windowed, box_outline, box_outline_area
 # the step limit of each run in recipes/detect.py (the agents train with 100): on synth-multi's test split the shipped
 # agent's AP50 is 0.820 at 40 steps against 0.830 at 100, at twice the frames per second (docs/results.md)
 DETECT_MAX_STEPS = 40
+_UNSET = object()  # a Detector.for_agent argument not given: the agent's setting
 # frames recipes/detect.py searches at once from files and videos (live sources: 1): every environment step and
 # network call is shared by all runs of a batch, so larger batches amortise their fixed cost (docs/results.md)
 DETECT_BATCH = 24
@@ -359,6 +364,7 @@ class Detector:
         # set, runs are searched by BoxSearchEnv.search instead of run_pairs with ``policy``
         self.values: Callable[[dict], Tensor] | None = None
         self.config: dict = {}
+        self.settings: dict = {}  # what for_agent chose (refiner, verifier, proposals, ...)
         # the last batch's environment and what it was built for: the next batch of the same size (a camera's next
         # frame) is searched in it, its images replaced (every round of a batch searches in one environment)
         self._last_env: tuple[tuple, OmniDetectionEnv] | None = None
@@ -405,6 +411,64 @@ class Detector:
         detector.policy, detector.scorer, detector.network = agent.greedy(), agent.scorer(), agent.network
         detector.values = agent.greedy_values()  # the search then runs without TensorDicts (BoxSearchEnv.search)
         detector.config = {"run": state["run"], "config": state["config"], "network": state["network"]["class"]}
+        return detector
+
+    @classmethod
+    def for_agent(cls, camera, checkpoint: str | os.PathLike | None = None, *, device: str | torch.device = "cpu",
+                  refiner=_UNSET, verifier=_UNSET, proposals: str | None = None, verifier_weight: float | None = None,
+                  max_steps: int | None = DETECT_MAX_STEPS, mirror: bool = False, **kwargs) -> "Detector":
+        """The detector ``recipes/detect.py`` builds for ``checkpoint`` (a file or a shipped agent's name;
+        None: the default agent) when given no option but its frames: each run limited to
+        :data:`DETECT_MAX_STEPS` steps, and for a shipped agent its refiner, verifier and the settings
+        its :data:`~omnidrl.pretrained.PRETRAINED` entry names under ``"detect"`` (for ``catadioptric``:
+        refined grid boxes scored by its classifier and the ceiling verifier).
+
+        Each argument given replaces its setting, as an option does in the recipe: ``refiner`` and
+        ``verifier`` (not given: the agent's setting, else ``"auto"``) are ``"auto"`` (the one shipped with a
+        shipped agent, none for a user's own), ``"none"`` or None, a file or shipped name, or a loaded
+        :class:`~omnidrl.refine.Refiner` /
+        :class:`~omnidrl.verify.Verifier`; ``proposals`` ``"agent"`` (the agent's search), ``"grid"``
+        (:class:`GridProposals` only; pass ``grid=`` for other rings) or ``"both"``; ``mirror``
+        test-time mirroring of the refiner and verifier (and ``mirror_scores``); the rest as
+        :meth:`from_checkpoint` and the constructor take them. The settings it applied are in
+        ``detector.settings`` (the refiner's and verifier's files). Errors as :meth:`from_checkpoint`'s, and a ``ValueError`` for a
+        verifier weight without a verifier or grid proposals without a refiner.
+        """
+        from .pretrained import _companion_file, detect_settings, load_refiner, load_verifier, resolve_checkpoint
+
+        path = resolve_checkpoint(checkpoint)
+        own = detect_settings(checkpoint)
+        settings = {"refiner": refiner if refiner is not _UNSET else own.get("refiner", "auto"),
+                    "verifier": verifier if verifier is not _UNSET else own.get("verifier", "auto"),
+                    "proposals": proposals if proposals is not None else own.get("proposals", "agent")}
+        if settings["proposals"] not in ("agent", "grid", "both"):
+            raise ValueError(f"proposals must be 'agent', 'grid' or 'both', got {settings['proposals']!r}")
+        refiner = settings["refiner"]
+        if refiner is None or isinstance(refiner, (str, os.PathLike)):
+            file = _companion_file(refiner, path, "refiner")
+            settings["refiner"] = None if file is None else str(file)
+            refiner = load_refiner(file, device=device, mirror=mirror)
+        verifier = settings["verifier"]
+        if verifier is None or isinstance(verifier, (str, os.PathLike)):
+            file = _companion_file(verifier, path, "verifier")
+            settings["verifier"] = None if file is None else str(file)
+            verifier = load_verifier(file, device=device, mirror=mirror)
+        if verifier is None:
+            if verifier_weight is not None and verifier_weight != 1.0:
+                raise ValueError(f"verifier_weight {verifier_weight} weighs a verifier's score, and this detector has none")
+            verifier_weight = 1.0
+        elif verifier_weight is None:
+            verifier_weight = own.get("verifier_weight", 1.0)
+        if settings["proposals"] != "agent":
+            if refiner is None:
+                raise ValueError(f"proposals {settings['proposals']!r}: grid boxes are refined where they lie: they need a refiner")
+            kwargs.setdefault("grid", GridProposals())
+        kwargs.setdefault("search", settings["proposals"] != "grid")
+        kwargs.setdefault("mirror_scores", mirror)
+        detector = cls.from_checkpoint(path, camera, device=device, max_steps=max_steps, refiner=refiner, verifier=verifier,
+                                       verifier_weight=verifier_weight, **kwargs)
+        detector.settings = {**{k: v if isinstance(v, (str, type(None))) else type(v).__name__ for k, v in settings.items()},
+                             "verifier_weight": verifier_weight, "max_steps": max_steps}
         return detector
 
     # ------------------------------------------------------------------ pieces

@@ -5,8 +5,10 @@ A shipped agent is a checkpoint (see :mod:`omnidrl.checkpoint`) stripped of its 
 configuration it was trained with and the run's record. It loads weights-only like any other
 checkpoint, so ``recipes/detect.py --checkpoint`` takes a shipped agent's name or a file alike.
 
+    from omnidrl.detect import Detector
     from omnidrl.pretrained import pretrained_path
-    detector = Detector.from_checkpoint(pretrained_path("catadioptric"), camera)
+    detector = Detector.for_agent(camera, "catadioptric")   # recipes/detect.py's detector, its settings included
+    search = Detector.from_checkpoint(pretrained_path("catadioptric"), camera)  # the agent's search alone
 
 Every entry of :data:`PRETRAINED` names the command that trained it; ``omnidrl export
 CHECKPOINT OUT.pt`` writes the shipped file from that run's checkpoint. An agent's entry may

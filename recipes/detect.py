@@ -262,13 +262,12 @@ def main(argv=None) -> dict:
                   f"{given}", file=sys.stderr)
         search_cameras = [c.scaled(args.scale) if args.scale != 1 else c for c in cameras]
         # one detector per camera (a dataset may have a calibration per image), all with the checkpoint's agent
-        detectors = [Detector.from_checkpoint(checkpoint, c, device=args.device, rounds=args.rounds, max_steps=args.max_steps,
-                                              merge_iou=args.merge_iou, select_threshold=args.select_threshold, continue_score=args.continue_score,
-                                              continue_on=args.continue_on, min_score=args.min_score, refiner=refiner, start_rings=args.start_rings,
-                                              crop_backend=args.crop_backend, accept_timeouts=args.accept_timeouts,
-                                              retry_timeouts=args.retry_timeouts, mirror_scores=args.mirror,
-                                              verifier=verifier, verifier_weight=args.verifier_weight,
-                                              grid=args.grid, search=args.proposals != "grid")
+        detectors = [Detector.for_agent(c, checkpoint, device=args.device, rounds=args.rounds, max_steps=args.max_steps,
+                                        merge_iou=args.merge_iou, select_threshold=args.select_threshold, continue_score=args.continue_score,
+                                        continue_on=args.continue_on, min_score=args.min_score, refiner=refiner, start_rings=args.start_rings,
+                                        crop_backend=args.crop_backend, accept_timeouts=args.accept_timeouts,
+                                        retry_timeouts=args.retry_timeouts, mirror=args.mirror, verifier=verifier,
+                                        verifier_weight=args.verifier_weight, proposals=args.proposals, grid=args.grid)
                      for c in search_cameras]
     except (FileNotFoundError, ValueError, CalibrationError) as exc:  # (CheckpointError is a ValueError)
         sys.exit(f"error: {exc}")

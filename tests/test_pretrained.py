@@ -387,3 +387,44 @@ def test_detect_with_the_shipped_ceiling_agent_uses_its_settings_unless_told_oth
         recipe.main(base + ["--out", str(tmp_path / "bad"), "--verifier", "none", "--verifier-weight", "0.6"])
     assert "--verifier-weight weighs a verifier's score: it needs --verifier" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+
+
+def test_for_agent_is_the_detector_the_recipe_builds(tmp_path):
+    """``Detector.for_agent(camera)`` (the library) gives the detections ``recipes/detect.py`` writes for the same
+    frame with no option given (the default agent's refiner, verifier and settings), and each keyword replaces a
+    setting as an option does."""
+    import cv2
+
+    from omnidrl.camera import load_calibration, save_calibration
+
+    camera, scenes = rendered_scenes(DEFAULT_AGENT, 1, 50_000_000)
+    save_calibration(tmp_path / "camera.yaml", camera)
+    (tmp_path / "frames").mkdir()
+    cv2.imwrite(str(tmp_path / "frames" / "0.png"), cv2.cvtColor(scenes[0].image.permute(1, 2, 0).numpy(), cv2.COLOR_RGB2BGR))
+    sys.path.insert(0, str(REPO / "recipes"))
+    try:
+        import detect as recipe
+    finally:
+        sys.path.pop(0)
+    metrics = recipe.main(["--input", str(tmp_path / "frames"), "--calibration", str(tmp_path / "camera.yaml"), "--out",
+                           str(tmp_path / "run"), "--no-progress", "--no-record", "--threads", "1"])
+    written = json.loads((tmp_path / "run" / "detections.jsonl").read_text().splitlines()[0])["detections"]
+    detector = Detector.for_agent(load_calibration(tmp_path / "camera.yaml"), num_envs=None)
+    own = PRETRAINED[DEFAULT_AGENT]["detect"]
+    assert detector.settings["proposals"] == own["proposals"] == metrics["proposals"]
+    assert detector.refiner is not None and detector.verifier is not None and detector.grid is not None
+    assert detector.verifier_weight == own["verifier_weight"] and not detector.search
+    found = detector.detect(scenes[0].image[None])[0]
+    keys = ("rho", "beta", "width", "height", "score")
+    assert len(found) == len(written) >= 2
+    assert [[d.to_json()[k] for k in keys] for d in found] == [[d[k] for k in keys] for d in written]
+    # keywords replace settings: the agent's search alone; a weight without a verifier is refused
+    search = Detector.for_agent(camera, DEFAULT_AGENT, proposals="agent", verifier="none", refiner="auto")
+    assert search.search and search.grid is None and search.verifier is None and search.verifier_weight == 1.0
+    assert search.refiner is not None and search.settings["refiner"] == str(pretrained_path("catadioptric-refiner"))
+    assert detector.settings["refiner"] == metrics["refiner"] and detector.settings["verifier"] == metrics["verifier"]
+    assert search.env_options["max_steps"] == 40
+    with pytest.raises(ValueError, match="weighs a verifier's score"):
+        Detector.for_agent(camera, verifier="none", verifier_weight=0.5)
+    with pytest.raises(ValueError, match="need a refiner"):
+        Detector.for_agent(camera, refiner="none")

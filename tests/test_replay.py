@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -126,6 +128,49 @@ def test_photometric_augment_keeps_shapes_and_changes_crops():
     assert torch.equal(PhotometricAugment(0.0)(before.clone())["pixels"], before["pixels"])
     with pytest.raises(ValueError, match="strength"):
         PhotometricAugment(1.5)
+
+
+@pytest.mark.parametrize("strength", [1.0, 0.4])
+def test_photometric_augment_gives_kornias_numbers(strength):
+    """The fast path (each kornia step's own parameter draw, its transform on the images it chose)
+    against kornia's modules called as kornia calls them: the same numbers to the bit and the same
+    draws from torch's generator, whatever the batch (one image, none chosen, more than 32)."""
+    from omnidrl.augment import PhotometricAugment
+
+    aug = PhotometricAugment(strength)
+    assert aug._fast  # the installed kornia draws where the fast path reads (else the modules run as they are)
+    for seed, n in enumerate([1, 2, 5, 32, 33, 64] * 3):
+        x = torch.rand(n, 3, 24, 20, generator=torch.Generator().manual_seed(100 + seed))
+        torch.manual_seed(seed)
+        expected, after = aug.pipeline(x.clone()), torch.rand(4)
+        torch.manual_seed(seed)
+        got, after_fast = aug.augment(x.clone()), torch.rand(4)
+        assert torch.equal(got, expected), (seed, n)
+        assert torch.equal(after_fast, after)  # the generator advanced as far
+    assert not torch.equal(got, x)
+
+
+def test_colour_jitter_is_the_plain_formula():
+    """The in-place blend and the batched product give the numbers of the plain expression
+    c·M x + (1 − c)·mean luminance, bit for bit (training reproduces its runs)."""
+    from omnidrl.augment import _YIQ, colour_transform
+
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(7, 3, 9, 11, generator=g)
+    hue, sat, bright, con = (torch.rand(7, generator=g) for _ in range(4))
+    got = colour_transform(x, hue - 0.5, sat + 0.5, bright + 0.5, con + 0.5)
+    yiq = _YIQ.to(x)
+    theta = 2 * math.pi * (hue - 0.5)
+    rot = torch.zeros(7, 3, 3)
+    rot[:, 0, 0] = 1
+    rot[:, 1, 1], rot[:, 1, 2], rot[:, 2, 1], rot[:, 2, 2] = theta.cos(), -theta.sin(), theta.sin(), theta.cos()
+    s = (sat + 0.5)[:, None, None]
+    m = (bright + 0.5)[:, None, None] * (s * torch.eye(3) + (1 - s) * (torch.ones(3, 1) @ yiq[:1]))
+    m = m @ torch.linalg.inv(yiq) @ rot @ yiq
+    y = torch.einsum("nij,njhw->nihw", m, x)
+    luma = torch.einsum("j,njhw->nhw", yiq[0], y).mean((-1, -2))
+    c = (con + 0.5)[:, None, None, None]
+    assert torch.equal(got, (c * y + (1 - c) * luma[:, None, None, None]).clamp(0, 1))
 
 
 def _episodes(rewards, done, trailing=True):
