@@ -143,6 +143,12 @@ def parse_args(argv) -> argparse.Namespace:
         p.error("--images and --threads must be >= 0")
     if not (0 < args.scale <= 4):
         p.error(f"--scale must be in (0, 4], got {args.scale}")
+    if args.proposals == "grid":  # no agent run: these options change nothing (benches pass them to every detector)
+        idle = [f"--{n.replace('_', '-')}" for n in ("rounds", "max_steps", "start_rings", "select_threshold", "continue_score",
+                                                     "continue_on") if getattr(args, n) != p.get_default(n)]
+        if idle:
+            print(f"note: {', '.join(idle)} set the agent's search, which --proposals grid does not run: "
+                  "they change nothing (--proposals agent or both runs it)", file=sys.stderr)
     if args.start_rings in (["auto"], ["agent"]):
         args.start_rings = "auto" if args.start_rings == ["auto"] else None
     else:

@@ -428,3 +428,20 @@ def test_for_agent_is_the_detector_the_recipe_builds(tmp_path):
         Detector.for_agent(camera, verifier="none", verifier_weight=0.5)
     with pytest.raises(ValueError, match="need a refiner"):
         Detector.for_agent(camera, refiner="none")
+
+
+def test_search_options_with_grid_proposals_are_said_to_change_nothing(capsys):
+    """With grid proposals (both shipped agents' default) no agent run is searched: the search's options given are
+    named on the console; with the agent's search they are not."""
+    sys.path.insert(0, str(REPO / "recipes"))
+    try:
+        import detect as recipe
+    finally:
+        sys.path.pop(0)
+    base = ["--input", "frames", "--calibration", "camera.yaml"]
+    recipe.parse_args(base + ["--rounds", "3", "--start-rings", "1", "2"])
+    err = capsys.readouterr().err
+    assert "note: --rounds, --start-rings set the agent's search, which --proposals grid does not run" in err
+    recipe.parse_args(base + ["--rounds", "3", "--proposals", "agent", "--verifier", "none", "--refiner", "auto"])
+    recipe.parse_args(base)
+    assert "note:" not in capsys.readouterr().err
