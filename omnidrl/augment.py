@@ -135,10 +135,10 @@ class PhotometricAugment:
             K.RandomGaussianNoise(mean=0.0, std=0.04 * s, p=0.3),
             K.RandomErasing(scale=(0.02, 0.02 + 0.13 * s), ratio=(0.3, 3.3), p=0.3),
         )
-        self._noise = self.pipeline[3]
-        # the fast path reads kornia's parameter draws (kornia >= 0.9); with an older kornia the modules run as they are
+        # the fast path reads kornia's parameter draws (kornia >= 0.9, whose noise is one of them); with an older
+        # kornia the modules run as they are
         self._fast = all(hasattr(m, "forward_parameters") and hasattr(m, "apply_transform") for m in self.pipeline[1:]) and \
-            hasattr(self._noise, "__batch_prob_generator__") and hasattr(getattr(self._noise, "_param_generator", None), "std")
+            getattr(self.pipeline[3], "_param_generator", None) is not None
 
     @torch.no_grad()
     def __call__(self, td: TensorDictBase) -> TensorDictBase:
@@ -166,19 +166,12 @@ class PhotometricAugment:
         if not self._fast:
             return self.pipeline(x)
         x = self.pipeline[0](x)
-        for step in list(self.pipeline)[1:]:
-            if step is self._noise:  # its draw is the whole batch's noise; only the chosen images' is added
-                chosen = (step.__batch_prob_generator__(x.shape, step.p, step.p_batch, False) > 0.5).nonzero().squeeze(1)
-                noise = step._param_generator
-                eps = torch.randn(x.shape, device=noise.device or torch.device("cpu"), dtype=noise.dtype or torch.get_default_dtype())
-                if chosen.numel():
-                    x.index_copy_(0, chosen, x[chosen] + (noise.mean + eps[chosen] * noise.std))
-                continue
-            params = step.forward_parameters(x.shape)
+        n = x.shape[0]
+        for step in self.pipeline[1:]:
+            params = step.forward_parameters(x.shape)  # per image, the noise included: the chosen rows are picked
             chosen = (params["batch_prob"] > 0.5).nonzero().squeeze(1)
             if chosen.numel() == 0:
                 continue
-            n = x.shape[0]
             picked = {k: v[chosen] if k != "forward_input_shape" and v.ndim and v.shape[0] == n else v
                       for k, v in params.items()}
             x.index_copy_(0, chosen, step.apply_transform(x[chosen], picked, step.flags))
