@@ -431,8 +431,8 @@ class Detector:
         (:class:`GridProposals` only; pass ``grid=`` for other rings) or ``"both"``; ``mirror``
         test-time mirroring of the refiner and verifier (and ``mirror_scores``); the rest as
         :meth:`from_checkpoint` and the constructor take them. The settings it applied are in
-        ``detector.settings`` (the refiner's and verifier's files). Errors as :meth:`from_checkpoint`'s, and a ``ValueError`` for a
-        verifier weight without a verifier or grid proposals without a refiner.
+        ``detector.settings`` (the refiner's and verifier's files). Errors as :meth:`from_checkpoint`'s, and
+        a ``ValueError`` for a verifier weight without a verifier or grid proposals without a refiner.
         """
         from .pretrained import _companion_file, detect_settings, load_refiner, load_verifier, resolve_checkpoint
 
@@ -443,16 +443,17 @@ class Detector:
                     "proposals": proposals if proposals is not None else own.get("proposals", "agent")}
         if settings["proposals"] not in ("agent", "grid", "both"):
             raise ValueError(f"proposals must be 'agent', 'grid' or 'both', got {settings['proposals']!r}")
-        refiner = settings["refiner"]
-        if refiner is None or isinstance(refiner, (str, os.PathLike)):
-            file = _companion_file(refiner, path, "refiner")
-            settings["refiner"] = None if file is None else str(file)
-            refiner = load_refiner(file, device=device, mirror=mirror)
-        verifier = settings["verifier"]
-        if verifier is None or isinstance(verifier, (str, os.PathLike)):
-            file = _companion_file(verifier, path, "verifier")
-            settings["verifier"] = None if file is None else str(file)
-            verifier = load_verifier(file, device=device, mirror=mirror)
+        loaded = {}
+        for kind, load in (("refiner", load_refiner), ("verifier", load_verifier)):  # a name or file is read, an object kept
+            loaded[kind] = settings[kind]
+            if loaded[kind] is None or isinstance(loaded[kind], (str, os.PathLike)):
+                try:
+                    file = _companion_file(loaded[kind], path, kind)
+                    settings[kind] = None if file is None else str(file)
+                    loaded[kind] = load(file, device=device, mirror=mirror)
+                except (FileNotFoundError, ValueError) as exc:  # the error names the argument, then the file
+                    raise type(exc)(f"{kind}: {exc}") from None
+        refiner, verifier = loaded["refiner"], loaded["verifier"]
         if verifier is None:
             if verifier_weight is not None and verifier_weight != 1.0:
                 raise ValueError(f"verifier_weight {verifier_weight} weighs a verifier's score, and this detector has none")

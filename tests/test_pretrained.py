@@ -428,6 +428,8 @@ def test_for_agent_is_the_detector_the_recipe_builds(tmp_path):
         Detector.for_agent(camera, verifier="none", verifier_weight=0.5)
     with pytest.raises(ValueError, match="need a refiner"):
         Detector.for_agent(camera, refiner="none")
+    with pytest.raises(FileNotFoundError, match="^refiner: .*missing.pt"):
+        Detector.for_agent(camera, refiner=str(tmp_path / "missing.pt"))
 
 
 def test_search_options_with_grid_proposals_are_said_to_change_nothing(capsys):
