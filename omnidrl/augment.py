@@ -138,7 +138,8 @@ class PhotometricAugment:
         # the fast path reads kornia's parameter draws (kornia >= 0.9, whose noise is one of them); with an older
         # kornia the modules run as they are
         self._fast = all(hasattr(m, "forward_parameters") and hasattr(m, "apply_transform") for m in self.pipeline[1:]) and \
-            getattr(self.pipeline[3], "_param_generator", None) is not None
+            all(getattr(m, "_param_generator", None) is not None
+                for m in self.pipeline if isinstance(m, K.RandomGaussianNoise))
 
     @torch.no_grad()
     def __call__(self, td: TensorDictBase) -> TensorDictBase:
