@@ -273,7 +273,7 @@ PRESETS: dict[str, Config] = {
                           eval_images=2, checkpoint_every=48),
         expert=ExpertConfig(demo_frames=16),
     ),
-    # the paper's setting on a CPU (synth-921; the paper's tables): at most 30 minutes on one core of a 2-core machine
+    # the paper's setting on a CPU (synth-921; the paper's tables): 27-28 minutes on one core of the fastest CPU timed
     # (rectified crops: a person looks the same, upright, at every azimuth, which the CNN learns far sooner than the
     # rotated person of the paper's enclosing crop; see docs/results.md)
     "quick": _QUICK,
