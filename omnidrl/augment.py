@@ -128,18 +128,18 @@ class PhotometricAugment:
             raise ValueError(f"strength must be in [0, 1], got {strength}")
         s = float(strength)
         self.strength, self.keys = s, tuple(keys)
+        noise = K.RandomGaussianNoise(mean=0.0, std=0.04 * s, p=0.3)
         self.pipeline = torch.nn.Sequential(
             ColourJitter(brightness=0.4 * s, contrast=0.4 * s, saturation=0.4 * s, hue=0.08 * s, p=0.8),
             K.RandomGrayscale(p=0.1 * s),
             K.RandomGaussianBlur((5, 5), (0.1, 0.1 + 1.5 * s), p=0.3),
-            K.RandomGaussianNoise(mean=0.0, std=0.04 * s, p=0.3),
+            noise,
             K.RandomErasing(scale=(0.02, 0.02 + 0.13 * s), ratio=(0.3, 3.3), p=0.3),
         )
         # the fast path reads kornia's parameter draws (kornia >= 0.9, whose noise is one of them); with an older
         # kornia the modules run as they are
         self._fast = all(hasattr(m, "forward_parameters") and hasattr(m, "apply_transform") for m in self.pipeline[1:]) and \
-            all(getattr(m, "_param_generator", None) is not None
-                for m in self.pipeline if isinstance(m, K.RandomGaussianNoise))
+            getattr(noise, "_param_generator", None) is not None
 
     @torch.no_grad()
     def __call__(self, td: TensorDictBase) -> TensorDictBase:
