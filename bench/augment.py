@@ -4,8 +4,9 @@ chose; see :mod:`omnidrl.augment`).
 
 Both sides augment the same float crops (``--batch`` of ``--size`` px, as the main job's updates do
 three times: the transitions' two observations and the classifier's start crops) from the same seed,
-so their outputs are compared bit for bit as well as timed. They are measured ``--repeats`` times,
-alternately (a passing load hits both alike); the medians are printed with the ratio's range.
+so their outputs are compared bit for bit as well as timed; ``LeanPhotometricAugment.augment`` (the same
+distributions, other draws: only what the chosen images use) is timed beside them. They are measured
+``--repeats`` times, alternately (a passing load hits all alike); the medians are printed with the ratios' ranges.
 
     python bench/augment.py                       # 32 crops of 84 px, one thread: about 20 s
     python bench/augment.py --batch 64 --size 64 --repeats 7
@@ -19,7 +20,7 @@ import time
 
 import torch
 
-from omnidrl.augment import PhotometricAugment
+from omnidrl.augment import LeanPhotometricAugment, PhotometricAugment
 
 
 def per_batch_ms(fn, x: torch.Tensor, calls: int) -> float:
@@ -50,17 +51,24 @@ def main(argv=None) -> dict:
         a = aug.pipeline(x)
         torch.manual_seed(seed)
         same &= torch.equal(a, aug.augment(x))
-    kornia_ms, fast_ms = [], []
+    lean = LeanPhotometricAugment()
+    kornia_ms, fast_ms, lean_ms = [], [], []
     for _ in range(args.repeats):
         kornia_ms.append(per_batch_ms(aug.pipeline, x, args.calls))
         fast_ms.append(per_batch_ms(aug.augment, x, args.calls))
+        lean_ms.append(per_batch_ms(lean.augment, x, args.calls))
     ratios = sorted(k / f for k, f in zip(kornia_ms, fast_ms))
+    lean_ratios = sorted(f / g for f, g in zip(fast_ms, lean_ms))
     out = {"kornia_ms": statistics.median(kornia_ms), "fast_ms": statistics.median(fast_ms),
-           "ratio": statistics.median(ratios), "ratio_range": (ratios[0], ratios[-1]), "identical": bool(same)}
+           "lean_ms": statistics.median(lean_ms), "ratio": statistics.median(ratios),
+           "ratio_range": (ratios[0], ratios[-1]), "lean_ratio": statistics.median(lean_ratios),
+           "lean_ratio_range": (lean_ratios[0], lean_ratios[-1]), "identical": bool(same)}
     print(f"| path ({args.batch} crops of {args.size} px, {args.threads} thread(s)) | ms a batch |\n|---|---|\n"
-          f"| kornia's modules | {out['kornia_ms']:.2f} |\n| PhotometricAugment.augment | {out['fast_ms']:.2f} |\n\n"
-          f"ratio {out['ratio']:.2f} (range {ratios[0]:.2f}-{ratios[-1]:.2f} over {args.repeats} repeats); "
-          f"outputs identical: {same}")
+          f"| kornia's modules | {out['kornia_ms']:.2f} |\n| PhotometricAugment.augment | {out['fast_ms']:.2f} |\n"
+          f"| LeanPhotometricAugment.augment | {out['lean_ms']:.2f} |\n\n"
+          f"kornia's / PhotometricAugment's {out['ratio']:.2f} (range {ratios[0]:.2f}-{ratios[-1]:.2f} over {args.repeats} "
+          f"repeats; outputs identical: {same}); PhotometricAugment's / the lean one's {out['lean_ratio']:.2f} "
+          f"(range {lean_ratios[0]:.2f}-{lean_ratios[-1]:.2f})")
     return out
 
 

@@ -10,6 +10,11 @@ called on a sampled batch before the update (:class:`omnidrl.trainer.Learner`'s
 - :class:`PhotometricAugment` is colour jitter (:class:`ColourJitter`), greyscale and
   kornia's Gaussian blur, Gaussian noise and random erasing (cutout): the variation of
   real sensors and scenes that a rendered training set lacks.
+- :class:`LeanPhotometricAugment` is the same augmentation with the same distributions,
+  drawing random numbers only for the images each step picks and applying each step
+  directly (one affine colour product, a separable blur of the picked images, noise
+  drawn for them alone, one rectangle each erased): less than half the time of
+  :class:`PhotometricAugment`, whose draws are kornia's to the bit.
 - :class:`ColourJitter` draws brightness, contrast, saturation and hue changes as one
   affine colour transform per crop (hue a rotation about the grey axis in YIQ space), so
   a batch costs one small matrix product: kornia's ``ColorJitter`` goes through HSV and
@@ -28,12 +33,13 @@ from tensordict import TensorDictBase
 
 from .config import AugmentConfig
 
-__all__ = ["FlipHalf", "colour_transform", "ColourJitter", "PhotometricAugment", "Compose", "make_augmentation", "AUGMENTATIONS"]
+__all__ = ["FlipHalf", "colour_transform", "ColourJitter", "PhotometricAugment", "LeanPhotometricAugment", "Compose",
+           "make_augmentation", "AUGMENTATIONS"]
 
 # RGB -> YIQ (NTSC): Y is the luminance; a hue change turns the chroma plane (I, Q) about the Y axis
 _YIQ = torch.tensor([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]], dtype=torch.float64)
 
-AUGMENTATIONS = ("none", "photometric")
+AUGMENTATIONS = ("none", "photometric", "photometric-lean")
 
 
 class FlipHalf:
@@ -179,6 +185,122 @@ class PhotometricAugment:
         return x
 
 
+class LeanPhotometricAugment(PhotometricAugment):
+    """:class:`PhotometricAugment`'s steps, in its order and with its distributions, drawn lean.
+
+    Per image, one row of uniforms (torch's global generator) decides every step and its
+    parameters; Gaussian noise is drawn for the images that get it alone. The steps:
+
+    1. colour jitter with p = 0.8 (:class:`ColourJitter`'s ranges; its contrast blend is
+       folded into the colour matrix: the blend target, the mean luminance, is linear in
+       the image, so the step is one ``baddbmm`` of each image with a 3×3 matrix and an
+       offset, then clipped to [0, 1]);
+    2. greyscale with p = 0.1 (luminance 0.299 R + 0.587 G + 0.114 B, kornia's weights);
+    3. Gaussian blur with p = 0.3: σ ~ U(0.1, 0.1 + 1.5 s) px, 5 taps a side, reflected
+       borders, separable (as kornia's ``RandomGaussianBlur((5, 5), ...)``);
+    4. Gaussian noise with p = 0.3, σ 0.04 s;
+    5. random erasing with p = 0.3: a rectangle of U(0.02, 0.02 + 0.13 s) of the area, its
+       height over width from U(0.3, 1) or U(1, 3.3) by a fair coin, sides rounded and
+       clamped to the crop, its corner uniform over the places it fits, filled with 0
+       (kornia's ``RandomErasing`` draw).
+
+    The numbers differ from :class:`PhotometricAugment`'s (other draws, and every key's crops
+    are augmented as one batch); the distributions are the same (tested against kornia's on the
+    statistics of many draws). ``pipeline`` is the parent's (kornia's modules, for reference);
+    :meth:`augment` does not call it.
+    """
+
+    _YIQ_ROW = (0.299, 0.587, 0.114)
+
+    def __init__(self, strength: float = 1.0, keys: Sequence = ("pixels", ("next", "pixels"))) -> None:
+        super().__init__(strength, keys)
+        s = self.strength
+        self.colour = self.pipeline[0]
+        self.p_grey, self.sigma = 0.1 * s, (0.1, 0.1 + 1.5 * s)
+        self.noise_std, self.erase_scale, self.erase_ratio = 0.04 * s, (0.02, 0.02 + 0.13 * s), (0.3, 3.3)
+
+    @torch.no_grad()
+    def __call__(self, td: TensorDictBase) -> TensorDictBase:
+        """Every key's crops augmented in one batch (each crop with its own draw), as uint8 again."""
+        if self.strength == 0:
+            return td
+        keys = [k for k in self.keys if k in td.keys(include_nested=True) and td.get(k).shape[0] > 0]
+        if not keys:
+            return td
+        crops = [td.get(k) for k in keys]
+        x = torch.cat(crops).to(torch.float32).div_(255.0) if len(crops) > 1 else crops[0].to(torch.float32) / 255.0
+        out = self.augment(x).clamp_(0, 1).mul_(255.0).round_().to(torch.uint8)
+        for key, part in zip(keys, out.split([c.shape[0] for c in crops])):
+            td.set(key, part.contiguous())
+        return td
+
+    def _colour(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        c = self.colour
+        on = u[:, 4] < c.p
+        draw = lambda k, v: torch.where(on, 1 + (2 * u[:, k] - 1) * v, 1.0)  # noqa: E731
+        hue = torch.where(on, (2 * u[:, 0] - 1) * c.hue, 0.0)
+        sat, bright, contrast = draw(1, c.saturation), draw(2, c.brightness), draw(3, c.contrast)
+        n = x.shape[0]
+        yiq = _YIQ.to(x)
+        theta = 2 * math.pi * hue
+        cos, sin = torch.cos(theta), torch.sin(theta)
+        rot = torch.zeros(n, 3, 3, dtype=x.dtype)
+        rot[:, 0, 0] = 1
+        rot[:, 1, 1], rot[:, 1, 2], rot[:, 2, 1], rot[:, 2, 2] = cos, -sin, sin, cos
+        grey = torch.ones(3, 1, dtype=x.dtype) @ yiq[:1]
+        s = sat[:, None, None]
+        m = bright[:, None, None] * (s * torch.eye(3, dtype=x.dtype) + (1 - s) * grey)
+        m = m @ torch.linalg.inv(yiq) @ rot @ yiq  # (n, 3, 3): saturation, brightness and hue
+        flat = x.reshape(n, 3, -1)
+        # contrast: c (M x) + (1 - c) * mean luminance of M x, which is yiq[0] M mean(x)
+        luma = ((yiq[0] @ m) * flat.mean(-1)).sum(-1).reshape(n, 1, 1)
+        k = contrast[:, None, None]
+        return torch.baddbmm((1 - k) * luma, k * m, flat).clamp_(0, 1).reshape(x.shape)
+
+    def augment(self, x: torch.Tensor) -> torch.Tensor:
+        """The five steps on float images (n, 3, H, W) in [0, 1], in place where it can."""
+        n, _, h, w = x.shape
+        u = torch.rand(n, 15)
+        x = self._colour(x, u)
+        picked = lambda col, p: (u[:, col] < p).nonzero().squeeze(1)  # noqa: E731
+        grey = picked(5, self.p_grey)
+        if grey.numel():
+            luma = torch.einsum("c,nchw->nhw", torch.tensor(self._YIQ_ROW, dtype=x.dtype), x[grey])
+            x.index_copy_(0, grey, luma[:, None].expand(-1, 3, -1, -1))
+        blur = picked(6, 0.3)
+        if blur.numel():
+            x.index_copy_(0, blur, self._blur(x[blur], self.sigma[0] + (self.sigma[1] - self.sigma[0]) * u[blur, 7]))
+        noisy = picked(8, 0.3)
+        if noisy.numel():
+            x.index_add_(0, noisy, torch.randn(noisy.numel(), *x.shape[1:], dtype=x.dtype).mul_(self.noise_std))
+        erase = picked(9, 0.3)
+        if erase.numel():
+            v = u[erase]
+            lo, hi = self.erase_scale
+            area = (lo + (hi - lo) * v[:, 10]) * (h * w)
+            r0, r1 = self.erase_ratio
+            ratio = torch.where(v[:, 11] < 0.5, r0 + (1 - r0) * v[:, 12], 1 + (r1 - 1) * v[:, 12])
+            bh = torch.round((area * ratio).sqrt()).clamp(1, h)
+            bw = torch.round((area / ratio).sqrt()).clamp(1, w)
+            ys = (v[:, 13] * (h - bh + 1)).floor()
+            xs = (v[:, 14] * (w - bw + 1)).floor()
+            for i, y0, x0, hh, ww in zip(erase.tolist(), ys.tolist(), xs.tolist(), bh.tolist(), bw.tolist()):
+                x[i, :, int(y0):int(y0 + hh), int(x0):int(x0 + ww)] = 0
+        return x
+
+    @staticmethod
+    def _blur(x: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+        """Images (k, C, H, W) blurred by a separable 5-tap Gaussian of σ (k,) each, borders reflected."""
+        k, c, h, w = x.shape
+        taps = torch.arange(-2, 3, dtype=x.dtype)
+        g = torch.exp(-(taps[None] ** 2) / (2 * sigma[:, None].to(x.dtype) ** 2))
+        g = (g / g.sum(1, keepdim=True)).repeat_interleave(c, 0)  # (k C, 5)
+        y = torch.nn.functional.pad(x.reshape(1, k * c, h, w), (2, 2, 2, 2), mode="reflect")
+        y = torch.nn.functional.conv2d(y, g[:, None, None, :], groups=k * c)
+        y = torch.nn.functional.conv2d(y, g[:, None, :, None], groups=k * c)
+        return y.reshape(k, c, h, w)
+
+
 class Compose:
     """Apply several augmentations in turn."""
 
@@ -197,4 +319,6 @@ def make_augmentation(config: AugmentConfig) -> PhotometricAugment | None:
         return None
     if config.augment == "photometric":
         return PhotometricAugment(config.augment_strength)
+    if config.augment == "photometric-lean":
+        return LeanPhotometricAugment(config.augment_strength)
     raise ValueError(f"augment must be one of {AUGMENTATIONS}, got {config.augment!r}")

@@ -148,7 +148,7 @@ class ClassifierConfig:
 
 @dataclass(frozen=True)
 class AugmentConfig:
-    augment: str = _f("none", "augmentation of replayed crops: 'none' or 'photometric' (see omnidrl.augment)")
+    augment: str = _f("none", "augmentation of replayed crops: 'none', 'photometric' or 'photometric-lean' (see omnidrl.augment)")
     augment_strength: float = _f(1.0, "scale of the augmentation's ranges, in [0, 1]")
 
 

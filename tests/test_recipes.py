@@ -76,7 +76,8 @@ def runs(tmp_path_factory, write_tiny_dataset):
     smoke = ("--preset", "smoke", "--data", data, "--no-progress")
     # the multitask run doubles as the first half of the resume test: the critical path, at full priority
     r.start("multitask", "multitask_ddqn.py", *smoke, "--frames", 48, "--out", base / "multitask", *OVERRIDES)
-    r.start("ddqn", "ddqn.py", *smoke, "--frames", 16, "--out", base / "ddqn", "--set", "n_steps=3", background=True)
+    r.start("ddqn", "ddqn.py", *smoke, "--frames", 16, "--out", base / "ddqn", "--set", "n_steps=3",
+            "--set", "augment=photometric-lean", background=True)
     r.start("caicedo", "caicedo.py", *smoke, "--frames", 16, "--out", base / "caicedo", background=True)
     three_tests = write_tiny_dataset(base / "tiny-3-test", train=1)  # one training image, three test images
     r.start("eval_images", "ddqn.py", "--preset", "smoke", "--data", three_tests, "--no-progress", "--frames", 16,
@@ -185,6 +186,7 @@ def test_ddqn_smoke(runs):
     assert state["network"]["class"] == "omnidrl.modules.networks:DQNNet"
     assert not any(k.startswith("cls_") for k in state["network"]["state_dict"])  # no classification branch
     assert state["config"]["loss"]["n_steps"] == 3 and state["training"]["updates"] > 0  # trained on 3-step returns
+    assert state["config"]["augment"]["augment"] == "photometric-lean"  # on augmented crops, the lean draws
 
 
 def test_caicedo_smoke(runs):

@@ -173,6 +173,95 @@ def test_colour_jitter_is_the_plain_formula():
     assert torch.equal(got, (c * y + (1 - c) * luma[:, None, None, None]).clamp(0, 1))
 
 
+def test_lean_colour_step_is_colour_transform():
+    """The lean colour step (contrast folded into one affine product) against :func:`colour_transform` on the
+    factors drawn from the same uniforms: the same images to float rounding."""
+    from omnidrl.augment import LeanPhotometricAugment, colour_transform
+
+    aug = LeanPhotometricAugment(1.0)
+    g = torch.Generator().manual_seed(4)
+    x, u = torch.rand(40, 3, 13, 17, generator=g), torch.rand(40, 15, generator=g)
+    on = u[:, 4] < 0.8
+    factor = lambda k: torch.where(on, 1 + (2 * u[:, k] - 1) * 0.4, 1.0)  # noqa: E731
+    hue = torch.where(on, (2 * u[:, 0] - 1) * 0.08, 0.0)
+    expected = colour_transform(x.clone(), hue, factor(1), factor(2), factor(3))
+    torch.testing.assert_close(aug._colour(x.clone(), u), expected, atol=2e-6, rtol=0)
+    assert 0 < int((~on).sum()) < 40
+    torch.testing.assert_close(aug._colour(x[~on], u[~on]), x[~on], atol=2e-6, rtol=0)  # unjittered images stay
+
+
+def test_lean_blur_is_kornias_gaussian_blur():
+    """The lean blur (two grouped 1-D convolutions) against kornia's ``gaussian_blur2d`` with the same σ per image."""
+    from kornia.filters import gaussian_blur2d
+
+    from omnidrl.augment import LeanPhotometricAugment
+
+    g = torch.Generator().manual_seed(5)
+    x, sigma = torch.rand(6, 3, 16, 21, generator=g), 0.1 + 1.5 * torch.rand(6, generator=g)
+    expected = gaussian_blur2d(x, (5, 5), sigma[:, None].expand(-1, 2), border_type="reflect")
+    torch.testing.assert_close(LeanPhotometricAugment._blur(x, sigma), expected, atol=1e-6, rtol=0)
+
+
+def test_lean_augment_draws_as_kornia_does():
+    """On many flat crops, each step's rate and the erased rectangles' sizes match kornia's modules of the same
+    settings (greyscale 0.1, noise 0.3 with σ 0.04, erasing 0.3 of 2-15 % of the area): the distributions
+    stand though the draws differ. Flat crops show each step: greyed ones have R = G = B (unless noise follows),
+    noisy ones spread, erased pixels are exactly 0 (nothing else reaches 0 from grey 0.5)."""
+    import kornia.augmentation as K
+
+    from omnidrl.augment import LeanPhotometricAugment
+
+    torch.manual_seed(0)
+    n = 6000
+    x = torch.tensor([0.45, 0.5, 0.55]).reshape(1, 3, 1, 1).expand(n, 3, 24, 24).contiguous()
+    out = LeanPhotometricAugment(1.0).augment(x.clone())
+    kept = out != 0
+    grey = ((out[:, 0] - out[:, 1]).abs().amax((-1, -2)) < 1e-6) & ((out[:, 1] - out[:, 2]).abs().amax((-1, -2)) < 1e-6)
+    area = (~kept).all(1).flatten(1).float().mean(1)
+    spread = out[area == 0].flatten(2).std(2).mean(1)  # each channel's spread over the crop, of crops not erased
+    # kornia's modules on the same flat crops, each alone
+    torch.manual_seed(1)
+    k_erased = K.RandomErasing(scale=(0.02, 0.15), ratio=(0.3, 3.3), p=0.3)(x.clone())
+    k_area = (k_erased == 0).all(1).flatten(1).float().mean(1)
+    k_noisy = K.RandomGaussianNoise(mean=0.0, std=0.04, p=0.3)(x[:2000].clone())
+    k_spread = (k_noisy - x[:2000]).flatten(1).std(1)
+    assert abs(grey.float().mean() - 0.1 * 0.7) < 0.012  # greyed and then not noisy
+    assert abs((spread > 0.02).float().mean() - (k_spread > 0.02).float().mean()) < 0.04  # noise's rate
+    assert abs(spread[spread > 0.02].median() - k_spread[k_spread > 0.02].median()) < 0.004  # and its σ
+    assert abs((area > 0).float().mean() - (k_area > 0).float().mean()) < 0.03  # erasing's rate
+    assert abs(area[area > 0].mean() - k_area[k_area > 0].mean()) < 0.006  # and its areas
+    assert area.max() <= 0.2 and area[area > 0].min() >= 0.005
+
+
+def test_lean_augment_keeps_the_interface():
+    """Like :class:`PhotometricAugment`: uint8 crops of the same shape, labels untouched, strength 0 the identity,
+    config ``photometric-lean`` builds it; and fewer random numbers drawn than kornia's (the point of it)."""
+    from omnidrl.augment import LeanPhotometricAugment, PhotometricAugment, make_augmentation
+    from omnidrl.config import AugmentConfig
+
+    torch.manual_seed(0)
+    crops = torch.randint(0, 256, (64, 3, 20, 20), dtype=torch.uint8)
+    td = TensorDict({"pixels": crops, "next": {"pixels": crops.clone()}, "person_coverage": torch.rand(64, 1)}, [64])
+    before = td.clone()
+    out = LeanPhotometricAugment(1.0)(td)
+    assert out["pixels"].dtype == torch.uint8 and out["pixels"].shape == before["pixels"].shape
+    assert (out["pixels"] != before["pixels"]).flatten(1).any(1).float().mean() > 0.7
+    differ = (out["pixels"] != out["next", "pixels"]).flatten(1).any(1).float().mean()
+    assert differ > 0.7  # the same crops in both keys, each drawn for on its own
+    assert torch.equal(out["person_coverage"], before["person_coverage"])
+    assert torch.equal(LeanPhotometricAugment(0.0)(before.clone())["pixels"], before["pixels"])
+    assert type(make_augmentation(AugmentConfig(augment="photometric-lean"))) is LeanPhotometricAugment
+    with pytest.raises(ValueError, match="augment must be one of"):
+        make_augmentation(AugmentConfig(augment="photometric-fast"))
+    x = torch.rand(32, 3, 20, 20)
+    state = torch.get_rng_state()
+    LeanPhotometricAugment(1.0).augment(x.clone())
+    lean_draws = torch.rand(1)
+    torch.set_rng_state(state)
+    PhotometricAugment(1.0).augment(x.clone())
+    assert not torch.equal(torch.rand(1), lean_draws)  # a different stream: runs with it are new runs
+
+
 def _episodes(rewards, done, trailing=True):
     """A collected batch (E, T) whose ``next`` observation of step t is t + 1 (and the env's index times 100)."""
     rewards, done = torch.as_tensor(rewards, dtype=torch.float32), torch.as_tensor(done, dtype=torch.bool)
