@@ -244,12 +244,12 @@ class LeanPhotometricAugment(PhotometricAugment):
         yiq = _YIQ.to(x)
         theta = 2 * math.pi * hue
         cos, sin = torch.cos(theta), torch.sin(theta)
-        rot = torch.zeros(n, 3, 3, dtype=x.dtype)
+        rot = torch.zeros(n, 3, 3, dtype=x.dtype, device=x.device)
         rot[:, 0, 0] = 1
         rot[:, 1, 1], rot[:, 1, 2], rot[:, 2, 1], rot[:, 2, 2] = cos, -sin, sin, cos
-        grey = torch.ones(3, 1, dtype=x.dtype) @ yiq[:1]
+        grey = torch.ones(3, 1, dtype=x.dtype, device=x.device) @ yiq[:1]
         s = sat[:, None, None]
-        m = bright[:, None, None] * (s * torch.eye(3, dtype=x.dtype) + (1 - s) * grey)
+        m = bright[:, None, None] * (s * torch.eye(3, dtype=x.dtype, device=x.device) + (1 - s) * grey)
         m = m @ torch.linalg.inv(yiq) @ rot @ yiq  # (n, 3, 3): saturation, brightness and hue
         flat = x.reshape(n, 3, -1)
         # contrast: c (M x) + (1 - c) * mean luminance of M x, which is yiq[0] M mean(x)
@@ -260,19 +260,19 @@ class LeanPhotometricAugment(PhotometricAugment):
     def augment(self, x: torch.Tensor) -> torch.Tensor:
         """The five steps on float images (n, 3, H, W) in [0, 1], in place where it can."""
         n, _, h, w = x.shape
-        u = torch.rand(n, 15)
+        u = torch.rand(n, 15).to(x)  # torch's global generator, as every augmentation here draws
         x = self._colour(x, u)
         picked = lambda col, p: (u[:, col] < p).nonzero().squeeze(1)  # noqa: E731
         grey = picked(5, self.p_grey)
         if grey.numel():
-            luma = torch.einsum("c,nchw->nhw", torch.tensor(self._YIQ_ROW, dtype=x.dtype), x[grey])
+            luma = torch.einsum("c,nchw->nhw", torch.tensor(self._YIQ_ROW, dtype=x.dtype, device=x.device), x[grey])
             x.index_copy_(0, grey, luma[:, None].expand(-1, 3, -1, -1))
         blur = picked(6, 0.3)
         if blur.numel():
             x.index_copy_(0, blur, self._blur(x[blur], self.sigma[0] + (self.sigma[1] - self.sigma[0]) * u[blur, 7]))
         noisy = picked(8, 0.3)
         if noisy.numel():
-            x.index_add_(0, noisy, torch.randn(noisy.numel(), *x.shape[1:], dtype=x.dtype).mul_(self.noise_std))
+            x.index_add_(0, noisy, torch.randn(noisy.numel(), *x.shape[1:]).to(x).mul_(self.noise_std))
         erase = picked(9, 0.3)
         if erase.numel():
             v = u[erase]
@@ -292,7 +292,7 @@ class LeanPhotometricAugment(PhotometricAugment):
     def _blur(x: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
         """Images (k, C, H, W) blurred by a separable 5-tap Gaussian of σ (k,) each, borders reflected."""
         k, c, h, w = x.shape
-        taps = torch.arange(-2, 3, dtype=x.dtype)
+        taps = torch.arange(-2, 3, dtype=x.dtype, device=x.device)
         g = torch.exp(-(taps[None] ** 2) / (2 * sigma[:, None].to(x.dtype) ** 2))
         g = (g / g.sum(1, keepdim=True)).repeat_interleave(c, 0)  # (k C, 5)
         y = torch.nn.functional.pad(x.reshape(1, k * c, h, w), (2, 2, 2, 2), mode="reflect")
