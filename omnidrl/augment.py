@@ -62,6 +62,21 @@ class FlipHalf:
         return td
 
 
+def _colour_matrix(x: torch.Tensor, hue: torch.Tensor, saturation: torch.Tensor, brightness: torch.Tensor) -> torch.Tensor:
+    """The (n, 3, 3) matrices of :func:`colour_transform`'s first three changes, in ``x``'s dtype and device."""
+    n = x.shape[0]
+    yiq = _YIQ.to(x)
+    theta = 2 * math.pi * hue.to(x)
+    rot = torch.zeros(n, 3, 3, dtype=x.dtype, device=x.device)
+    rot[:, 0, 0] = 1
+    rot[:, 1, 1], rot[:, 1, 2] = torch.cos(theta), -torch.sin(theta)
+    rot[:, 2, 1], rot[:, 2, 2] = torch.sin(theta), torch.cos(theta)
+    grey = torch.ones(3, 1, dtype=x.dtype, device=x.device) @ yiq[:1]  # every channel takes the luminance
+    sat = saturation.to(x)[:, None, None]
+    m = brightness.to(x)[:, None, None] * (sat * torch.eye(3, dtype=x.dtype, device=x.device) + (1 - sat) * grey)
+    return m @ torch.linalg.inv(yiq) @ rot @ yiq
+
+
 def colour_transform(x: torch.Tensor, hue: torch.Tensor, saturation: torch.Tensor, brightness: torch.Tensor,
                      contrast: torch.Tensor) -> torch.Tensor:
     """Images (n, 3, H, W) in [0, 1] with per-image colour changes (n,) each, clipped to [0, 1].
@@ -73,15 +88,7 @@ def colour_transform(x: torch.Tensor, hue: torch.Tensor, saturation: torch.Tenso
     """
     n = x.shape[0]
     yiq = _YIQ.to(x)
-    theta = 2 * math.pi * hue.to(x)
-    rot = torch.zeros(n, 3, 3, dtype=x.dtype, device=x.device)
-    rot[:, 0, 0] = 1
-    rot[:, 1, 1], rot[:, 1, 2] = torch.cos(theta), -torch.sin(theta)
-    rot[:, 2, 1], rot[:, 2, 2] = torch.sin(theta), torch.cos(theta)
-    grey = torch.ones(3, 1, dtype=x.dtype, device=x.device) @ yiq[:1]  # every channel takes the luminance
-    sat = saturation.to(x)[:, None, None]
-    m = brightness.to(x)[:, None, None] * (sat * torch.eye(3, dtype=x.dtype, device=x.device) + (1 - sat) * grey)
-    m = m @ torch.linalg.inv(yiq) @ rot @ yiq
+    m = _colour_matrix(x, hue, saturation, brightness)
     y = torch.bmm(m, x.reshape(n, 3, -1)).reshape(x.shape)
     luma = torch.einsum("j,njhw->nhw", yiq[0], y).mean((-1, -2))
     c = contrast.to(x)[:, None, None, None]
@@ -105,12 +112,16 @@ class ColourJitter(torch.nn.Module):
             raise ValueError(f"hue must be in [0, 0.5] and p in [0, 1], got {hue}, {p}")
         self.brightness, self.contrast, self.saturation, self.hue, self.p = brightness, contrast, saturation, hue, p
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        u = torch.rand(x.shape[0], 5)
+    def factors(self, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Hue, saturation, brightness and contrast (n,) each from uniforms ``u`` (n, ≥ 5): column 4 decides
+        whether an image is jittered, columns 0-3 draw its changes."""
         on = u[:, 4] < self.p
         draw = lambda k, v: torch.where(on, 1 + (2 * u[:, k] - 1) * v, 1.0)  # noqa: E731
         hue = torch.where(on, (2 * u[:, 0] - 1) * self.hue, 0.0)
-        return colour_transform(x, hue, draw(1, self.saturation), draw(2, self.brightness), draw(3, self.contrast))
+        return hue, draw(1, self.saturation), draw(2, self.brightness), draw(3, self.contrast)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return colour_transform(x, *self.factors(torch.rand(x.shape[0], 5)))
 
 
 class PhotometricAugment:
@@ -157,9 +168,12 @@ class PhotometricAugment:
             x = td.get(key)
             if x.shape[0] == 0:
                 continue
-            out = self.augment(x.to(torch.float32) / 255.0).clamp_(0, 1).mul_(255.0).round_().to(torch.uint8)
-            td.set(key, out.contiguous())
+            td.set(key, self._augment_uint8(x).contiguous())
         return td
+
+    def _augment_uint8(self, x: torch.Tensor) -> torch.Tensor:
+        """:meth:`augment` of uint8 crops, as uint8 again (rounded)."""
+        return self.augment(x.to(torch.float32) / 255.0).clamp_(0, 1).mul_(255.0).round_().to(torch.uint8)
 
     def augment(self, x: torch.Tensor) -> torch.Tensor:
         """The pipeline on float images (n, 3, H, W) in [0, 1]: the very numbers ``self.pipeline(x)`` gives.
@@ -210,8 +224,6 @@ class LeanPhotometricAugment(PhotometricAugment):
     :meth:`augment` does not call it.
     """
 
-    _YIQ_ROW = (0.299, 0.587, 0.114)
-
     def __init__(self, strength: float = 1.0, keys: Sequence = ("pixels", ("next", "pixels"))) -> None:
         super().__init__(strength, keys)
         s = self.strength
@@ -228,32 +240,18 @@ class LeanPhotometricAugment(PhotometricAugment):
         if not keys:
             return td
         crops = [td.get(k) for k in keys]
-        x = torch.cat(crops).to(torch.float32).div_(255.0) if len(crops) > 1 else crops[0].to(torch.float32) / 255.0
-        out = self.augment(x).clamp_(0, 1).mul_(255.0).round_().to(torch.uint8)
+        out = self._augment_uint8(torch.cat(crops))
         for key, part in zip(keys, out.split([c.shape[0] for c in crops])):
             td.set(key, part.contiguous())
         return td
 
     def _colour(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        c = self.colour
-        on = u[:, 4] < c.p
-        draw = lambda k, v: torch.where(on, 1 + (2 * u[:, k] - 1) * v, 1.0)  # noqa: E731
-        hue = torch.where(on, (2 * u[:, 0] - 1) * c.hue, 0.0)
-        sat, bright, contrast = draw(1, c.saturation), draw(2, c.brightness), draw(3, c.contrast)
+        hue, sat, bright, contrast = self.colour.factors(u)
         n = x.shape[0]
-        yiq = _YIQ.to(x)
-        theta = 2 * math.pi * hue
-        cos, sin = torch.cos(theta), torch.sin(theta)
-        rot = torch.zeros(n, 3, 3, dtype=x.dtype, device=x.device)
-        rot[:, 0, 0] = 1
-        rot[:, 1, 1], rot[:, 1, 2], rot[:, 2, 1], rot[:, 2, 2] = cos, -sin, sin, cos
-        grey = torch.ones(3, 1, dtype=x.dtype, device=x.device) @ yiq[:1]
-        s = sat[:, None, None]
-        m = bright[:, None, None] * (s * torch.eye(3, dtype=x.dtype, device=x.device) + (1 - s) * grey)
-        m = m @ torch.linalg.inv(yiq) @ rot @ yiq  # (n, 3, 3): saturation, brightness and hue
+        m = _colour_matrix(x, hue, sat, bright)  # (n, 3, 3): saturation, brightness and hue
         flat = x.reshape(n, 3, -1)
         # contrast: c (M x) + (1 - c) * mean luminance of M x, which is yiq[0] M mean(x)
-        luma = ((yiq[0] @ m) * flat.mean(-1)).sum(-1).reshape(n, 1, 1)
+        luma = ((_YIQ[0].to(x) @ m) * flat.mean(-1)).sum(-1).reshape(n, 1, 1)
         k = contrast[:, None, None]
         return torch.baddbmm((1 - k) * luma, k * m, flat).clamp_(0, 1).reshape(x.shape)
 
@@ -265,7 +263,7 @@ class LeanPhotometricAugment(PhotometricAugment):
         picked = lambda col, p: (u[:, col] < p).nonzero().squeeze(1)  # noqa: E731
         grey = picked(5, self.p_grey)
         if grey.numel():
-            luma = torch.einsum("c,nchw->nhw", torch.tensor(self._YIQ_ROW, dtype=x.dtype, device=x.device), x[grey])
+            luma = torch.einsum("c,nchw->nhw", _YIQ[0].to(x), x[grey])
             x.index_copy_(0, grey, luma[:, None].expand(-1, 3, -1, -1))
         blur = picked(6, 0.3)
         if blur.numel():
