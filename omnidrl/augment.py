@@ -165,11 +165,19 @@ class PhotometricAugment:
         for key in self.keys:
             if key not in td.keys(include_nested=True):
                 continue
-            x = td.get(key)
+            x = self._crops(td, key)
             if x.shape[0] == 0:
                 continue
             td.set(key, self._augment_uint8(x).contiguous())
         return td
+
+    @staticmethod
+    def _crops(td: TensorDictBase, key) -> torch.Tensor:
+        """``td[key]``, which must be a batch of colour crops (n, 3, H, W): else a ValueError naming the key."""
+        x = td.get(key)
+        if x.ndim != 4 or x.shape[1] != 3:
+            raise ValueError(f"augmentation: {key!r} must hold crops of shape (n, 3, H, W), got {tuple(x.shape)}")
+        return x
 
     def _augment_uint8(self, x: torch.Tensor) -> torch.Tensor:
         """:meth:`augment` of uint8 crops, as uint8 again (rounded)."""
@@ -236,7 +244,7 @@ class LeanPhotometricAugment(PhotometricAugment):
         """Every key's crops augmented in one batch (each crop with its own draw), as uint8 again."""
         if self.strength == 0:
             return td
-        keys = [k for k in self.keys if k in td.keys(include_nested=True) and td.get(k).shape[0] > 0]
+        keys = [k for k in self.keys if k in td.keys(include_nested=True) and self._crops(td, k).shape[0] > 0]
         if not keys:
             return td
         crops = [td.get(k) for k in keys]

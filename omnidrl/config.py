@@ -9,7 +9,7 @@ A :class:`Config` holds one frozen section per component a recipe builds:
 ``exploration`` Boltzmann temperature (or ε for ε-greedy) and its annealing
 ``buffer``     the replay buffer: size, storage, batch, priorities
 ``loss``       Double-DQN (γ, target period), the expert margin, the classifier's loss
-``optim``      Adam's learning rate, gradient clipping
+``optim``      Adam's learning rate and its decay, gradient clipping
 ``train``      frames, updates per batch, warm-up, evaluations, checkpoints
 ``expert``     the greedy IoU oracle's aids: demonstrations, guided exploration
 ``classifier`` the classifier's extra batches of start crops
@@ -116,7 +116,15 @@ class LossConfig:
 @dataclass(frozen=True)
 class OptimConfig:
     lr: float = _f(1e-4, "Adam's learning rate")
+    lr_end: float = _f(1.0, "learning rate at the last planned update, a fraction of lr, reached linearly (1: constant)")
+    lr_decay_from: float = _f(0.5, "share of the planned updates after which that linear decay begins")
     grad_clip: float = _f(10.0, "gradient norm clip")
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.lr_end) and 0 < self.lr_end <= 1):
+            raise ValueError(f"optim.lr_end must be in (0, 1], got {self.lr_end}")
+        if not (math.isfinite(self.lr_decay_from) and 0 <= self.lr_decay_from <= 1):
+            raise ValueError(f"optim.lr_decay_from must be in [0, 1], got {self.lr_decay_from}")
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,8 @@
 
 :class:`Learner` is one optimisation update: TorchRL's Double-DQN loss (with its hard
 target updater) plus, when given, DQfD's expert margin on the same Q-values and the
-classification branch's loss, alternating with the DQN step as in the paper (or summed).
+classification branch's loss, alternating with the DQN step as in the paper (or summed), and
+the learning-rate schedule when a run has one (:func:`lr_schedule`, over :func:`planned_updates`).
 
 :class:`Trainer` is the loop: collect a batch with TorchRL's ``Collector`` → store it in the
 replay buffer → update from replayed samples (and the buffer's priorities, when it has
@@ -16,7 +17,7 @@ runs: a recipe builds those and hands them over.
 from __future__ import annotations
 
 import dataclasses
-
+import math
 import signal
 import sys
 import time
@@ -42,7 +43,52 @@ from .objectives import dqn_loss_with_values
 from .replay import n_step_returns, replay_view
 from .run import RunFolder
 
-__all__ = ["Learner", "Trainer", "Evaluator", "log_collected", "stop_on_signals", "StopRequest"]
+__all__ = ["Learner", "Trainer", "Evaluator", "LinearDecay", "lr_schedule", "planned_updates", "log_collected",
+           "stop_on_signals", "StopRequest"]
+
+
+def planned_updates(config: Config) -> int:
+    """The updates a run of ``config`` makes: its pre-training updates, then ``updates_per_batch``
+    after each collected batch from the first that finds the buffer (demonstrations included)
+    holding ``warmup_frames`` transitions."""
+    train, expert = config.train, config.expert
+    batches = math.ceil(train.total_frames / train.frames_per_batch)
+    first = max(1, math.ceil((train.warmup_frames - expert.demo_frames) / train.frames_per_batch))
+    return expert.pretrain_updates + max(batches - first + 1, 0) * train.updates_per_batch
+
+
+class LinearDecay:
+    """A learning-rate factor for :class:`torch.optim.lr_scheduler.LambdaLR`: 1 for the first
+    ``hold`` updates, then linear to ``end`` at update ``total``, and ``end`` after.
+
+    Plain data only, so the scheduler's ``state_dict`` (which keeps this object's attributes)
+    loads with ``torch.load(weights_only=True)``.
+    """
+
+    def __init__(self, hold: int, total: int, end: float) -> None:
+        if not 0 <= hold <= total or total < 1:
+            raise ValueError(f"need 0 <= hold <= total and total >= 1, got hold={hold}, total={total}")
+        if not (math.isfinite(end) and 0 < end <= 1):
+            raise ValueError(f"end must be in (0, 1], got {end}")
+        self.hold, self.total, self.end = int(hold), int(total), float(end)
+
+    def __call__(self, update: int) -> float:
+        if update <= self.hold:
+            return 1.0
+        frac = min((update - self.hold) / max(self.total - self.hold, 1), 1.0)
+        return 1.0 + frac * (self.end - 1.0)
+
+
+def lr_schedule(optimizer: torch.optim.Optimizer, config: Config):
+    """``config.optim``'s learning-rate decay over :func:`planned_updates`, as torch's
+    :class:`~torch.optim.lr_scheduler.LambdaLR` stepped once an update; None when it is
+    constant (``lr_end`` = 1, every preset)."""
+    optim = config.optim  # (its ranges are checked where it is built, omnidrl.config.OptimConfig)
+    if optim.lr_end == 1.0:
+        return None
+    total = max(planned_updates(config), 1)
+    decay = LinearDecay(round(optim.lr_decay_from * total), total, optim.lr_end)
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, decay)
 
 
 class Learner:
@@ -63,12 +109,14 @@ class Learner:
             paper) or ``"sum"`` (one step on the summed losses); cls_weight: its weight.
         augment: called on each replayed batch before the losses (e.g.
             :class:`omnidrl.augment.PhotometricAugment`); None: none.
+        scheduler: a torch learning-rate scheduler of ``optimizer``, stepped once an update
+            (e.g. :func:`lr_schedule`); None: the learning rate stays.
     """
 
     def __init__(self, dqn_loss, target_updater, optimizer: torch.optim.Optimizer, *, grad_clip: float = 10.0,
                  margin_loss=None, margin_weight: float = 0.0, classification_loss=None, start_crops=None,
                  cls_mode: str = "alternate", cls_weight: float = 1.0,
-                 augment: Callable[[TensorDictBase], TensorDictBase] | None = None) -> None:
+                 augment: Callable[[TensorDictBase], TensorDictBase] | None = None, scheduler=None) -> None:
         if cls_mode not in ("alternate", "sum"):
             raise ValueError(f"cls_mode must be 'alternate' or 'sum', got {cls_mode!r}")
         self.dqn_loss, self.target_updater, self.optimizer = dqn_loss, target_updater, optimizer
@@ -78,6 +126,9 @@ class Learner:
         self.classification_loss, self.start_crops = classification_loss, start_crops
         self.cls_mode, self.cls_weight = cls_mode, cls_weight
         self.augment = augment
+        if scheduler is not None and getattr(scheduler, "optimizer", None) is not optimizer:
+            raise ValueError("scheduler must schedule the learner's optimizer")
+        self.scheduler = scheduler
 
     def classifier_batch(self, batch: TensorDictBase) -> TensorDictBase:
         """The classifier's batch: the replayed crops, or some of them and start crops."""
@@ -117,15 +168,30 @@ class Learner:
             c = self.classification_loss(self.classifier_batch(batch))
             self._optimise(self.cls_weight * c["loss_classification"])
             out["classification_loss"], out["cls_accuracy"] = c["loss_classification"].item(), c["accuracy"].item()
+        if self.scheduler is not None:
+            self.scheduler.step()
         out["dqn_loss"] = loss_td["loss"].item()
         return out
 
     def state_dict(self) -> dict:
-        return {"dqn_loss": self.dqn_loss.state_dict(), "optimizer": self.optimizer.state_dict()}
+        state = {"dqn_loss": self.dqn_loss.state_dict(), "optimizer": self.optimizer.state_dict()}
+        if self.scheduler is not None:
+            state["scheduler"] = self.scheduler.state_dict()
+        return state
 
     def load_state_dict(self, state: Mapping) -> None:
         self.dqn_loss.load_state_dict(state["dqn_loss"])
         self.optimizer.load_state_dict(state["optimizer"])
+        if self.scheduler is not None:
+            if "scheduler" not in state:
+                raise ValueError("the checkpoint has no learning-rate schedule state, but this run decays its learning rate")
+            stored = dict(state["scheduler"])
+            if "lr_lambdas" in stored:  # keep this run's plan (a resumed run may be given more frames): only the count loads
+                stored["lr_lambdas"] = [None] * len(stored["lr_lambdas"])
+            self.scheduler.load_state_dict(stored)
+            if isinstance(self.scheduler, torch.optim.lr_scheduler.LambdaLR):
+                for group, base, factor in zip(self.optimizer.param_groups, self.scheduler.base_lrs, self.scheduler.lr_lambdas):
+                    group["lr"] = base * factor(self.scheduler.last_epoch)
 
 
 @dataclass

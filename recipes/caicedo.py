@@ -25,7 +25,7 @@ from omnidrl.logging import RerunLogger
 from omnidrl.modules import BoltzmannExploration, DQNNet, GuidedExploration
 from omnidrl.objectives import ExpertMarginLoss
 from omnidrl.run import RunFolder
-from omnidrl.trainer import Evaluator, Learner, Trainer
+from omnidrl.trainer import Evaluator, Learner, Trainer, lr_schedule
 
 
 RECIPE = "caicedo"
@@ -70,7 +70,8 @@ def main(argv=None) -> dict:
     augment = make_augmentation(cfg.augment)  # photometric augmentation of replayed crops (off in the paper's presets)
     optimizer = torch.optim.Adam(agent.network.parameters(), lr=cfg.optim.lr, fused=True)
     learner = Learner(dqn_loss, target_updater, optimizer, grad_clip=cfg.optim.grad_clip, margin_loss=margin_loss,
-                      margin_weight=cfg.loss.expert_margin, augment=augment)
+                      margin_weight=cfg.loss.expert_margin, augment=augment,
+                      scheduler=lr_schedule(optimizer, cfg))  # Adam's lr decay (constant in every preset)
 
     # the loop: collect, store, update, anneal, evaluate on a test subset, checkpoint; then the whole test split
     evaluator = Evaluator(test_set, cfg, agent, kind=kind, device=args.device, seed=args.seed, unwarper=unwarper, progress=show)

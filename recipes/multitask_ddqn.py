@@ -29,7 +29,7 @@ from omnidrl.modules import BoltzmannExploration, GuidedExploration, MultiTaskNe
 from omnidrl.objectives import ClassificationLoss, ExpertMarginLoss
 from omnidrl.replay import make_start_crops
 from omnidrl.run import RunFolder
-from omnidrl.trainer import Evaluator, Learner, Trainer
+from omnidrl.trainer import Evaluator, Learner, Trainer, lr_schedule
 
 
 def make_network(cfg, env):
@@ -90,7 +90,8 @@ def main(argv=None, *, recipe: str = "multitask_ddqn", make_network=make_network
     optimizer = torch.optim.Adam(agent.network.parameters(), lr=cfg.optim.lr, fused=True)
     learner = Learner(dqn_loss, target_updater, optimizer, grad_clip=cfg.optim.grad_clip, margin_loss=margin_loss,
                       margin_weight=cfg.loss.expert_margin, classification_loss=cls_loss, start_crops=start_crops,
-                      cls_mode=cfg.loss.cls_mode, cls_weight=cfg.loss.cls_weight, augment=augment)
+                      cls_mode=cfg.loss.cls_mode, cls_weight=cfg.loss.cls_weight, augment=augment,
+                      scheduler=lr_schedule(optimizer, cfg))  # Adam's lr decay (constant in every preset)
 
     # the loop: collect, store, update, anneal, evaluate on a test subset, checkpoint; then the whole test split
     evaluator = Evaluator(test_set, cfg, agent, device=args.device, seed=args.seed, progress=show)

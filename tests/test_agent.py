@@ -372,6 +372,64 @@ def test_config_overrides_flat_or_dotted_and_clear_errors():
         get_preset("smoke").replace(crop_sise=3)
 
 
+def test_learning_rate_decay_by_hand_and_its_resume(env, batch, tmp_path):
+    """LinearDecay's factors by hand; the Learner steps the schedule once an update (its optimizer's
+    lr is lr * factor(updates) after every step); a checkpoint round trip (torch.load with
+    weights_only) restores the count and keeps the resumed run's own plan."""
+    from omnidrl.trainer import Learner, LinearDecay, lr_schedule, planned_updates
+
+    decay = LinearDecay(hold=2, total=6, end=0.2)
+    assert [decay(u) for u in range(9)] == pytest.approx([1, 1, 1, 0.8, 0.6, 0.4, 0.2, 0.2, 0.2])
+    assert LinearDecay(0, 4, 0.5)(2) == pytest.approx(0.75) and LinearDecay(3, 3, 0.1)(4) == pytest.approx(0.1)
+    for args, message in (((3, 2, 0.5), "hold <= total"), ((0, 0, 0.5), "total >= 1"), ((0, 4, 0.0), "end must"),
+                          ((0, 4, float("nan")), "end must")):
+        with pytest.raises(ValueError, match=message):
+            LinearDecay(*args)
+
+    # smoke: 96 frames in batches of 16, 2 updates each, the 16 demonstrations cover the warm-up: 6 * 2 updates
+    cfg = preset(lr=1e-3, lr_end=0.25, lr_decay_from=0.5)
+    assert planned_updates(cfg) == 12 and planned_updates(cfg.replace(demo_frames=0, warmup_frames=40)) == 4 * 2
+    assert planned_updates(cfg.replace(pretrain_updates=5)) == 17
+    expected = [1e-3 * LinearDecay(6, 12, 0.25)(u) for u in range(1, 13)]
+
+    def learner(cfg):
+        torch.manual_seed(0)
+        net = make_network("dqn", env, cfg)
+        loss, updater = make_dqn_loss(make_actor(net, env), cfg)
+        opt = torch.optim.Adam(net.parameters(), lr=cfg.optim.lr)
+        return Learner(loss, updater, opt, scheduler=lr_schedule(opt, cfg))
+
+    first = learner(cfg)
+    lrs = []
+    for _ in range(8):
+        first.step(batch.clone())
+        lrs.append(first.optimizer.param_groups[0]["lr"])
+    assert lrs == pytest.approx(expected[:8])
+    torch.save(first.state_dict(), tmp_path / "state.pt")
+    # resumed with twice the frames: the count (8) loads, the plan is the new one (24 updates, decay from 12)
+    longer = learner(cfg.replace(total_frames=192))
+    longer.load_state_dict(torch.load(tmp_path / "state.pt", weights_only=True))
+    assert longer.scheduler.last_epoch == 8 and longer.optimizer.param_groups[0]["lr"] == pytest.approx(1e-3)
+    longer.step(batch.clone())
+    assert longer.optimizer.param_groups[0]["lr"] == pytest.approx(1e-3 * LinearDecay(12, 24, 0.25)(9))
+    same = learner(cfg)
+    same.load_state_dict(torch.load(tmp_path / "state.pt", weights_only=True))
+    assert same.optimizer.param_groups[0]["lr"] == pytest.approx(expected[7])
+
+    # constant in every preset; a run that decays refuses a state without the schedule's
+    assert all(lr_schedule(torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))]), get_preset(n)) is None
+               for n in ("quick", "general", "paper", "smoke"))
+    with pytest.raises(ValueError, match="no learning-rate schedule state"):
+        learner(cfg).load_state_dict({k: v for k, v in first.state_dict().items() if k != "scheduler"})
+    with pytest.raises(ValueError, match="scheduler must schedule the learner's optimizer"):
+        other = torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))])
+        Learner(first.dqn_loss, first.target_updater, first.optimizer, scheduler=lr_schedule(other, cfg))
+    for item, message in (("lr_end=0", r"optim.lr_end must be in \(0, 1\], got 0.0"), ("lr_end=1.5", "lr_end must"),
+                          ("lr_decay_from=-0.1", r"optim.lr_decay_from must be in \[0, 1\]")):
+        with pytest.raises(ValueError, match=message):
+            preset(**__import__("omnidrl.config").config.parse_overrides([item]))
+
+
 def test_pedestrian_labels_threshold():
     cov = torch.tensor([[0.0], [0.4999], [0.5], [1.0]])
     assert pedestrian_labels(cov).tolist() == [0, 0, 1, 1]

@@ -22,7 +22,9 @@ REPO = Path(__file__).resolve().parents[1]
 RECIPES = REPO / "recipes"
 METRIC_KEYS = {"avg_steps", "avg_iou", "correct_pct", "rmse_rho", "rmse_beta", "std_rho", "std_beta", "train_steps", "detections_per_s"}
 # preset overrides of the multitask run: the classifier's start crops, the labelling oracle's trigger level, the episode rules
-OVERRIDES = ("--set", "cls_start_crops=12", "--set", "expert_trigger_iou=0.75", "--set", "cls_flip=true", "--set", "no_undo=true", "--set", "reward_iou=0.7")
+# and a learning-rate decay (which the resumed run continues on its own, longer plan)
+OVERRIDES = ("--set", "cls_start_crops=12", "--set", "expert_trigger_iou=0.75", "--set", "cls_flip=true", "--set", "no_undo=true",
+             "--set", "reward_iou=0.7", "--set", "lr_end=0.5", "--set", "lr_decay_from=0.25")
 TIMEOUT = 900  # seconds per subprocess; a smoke run takes a few seconds, far more on a loaded machine
 
 
@@ -90,6 +92,7 @@ def runs(tmp_path_factory, write_tiny_dataset):
     r.start("bad_checkpoint", "evaluate.py", "--checkpoint", garbage, "--out", base / "garbage", background=True)
     r.start("bad_set", "multitask_ddqn.py", *smoke, "--set", "lr=fast", "--out", base / "bad_set", background=True)
     r.start("bad_value", "multitask_ddqn.py", *smoke, "--set", "crop_context=2", "--out", base / "bad_value", background=True)
+    r.start("bad_augment", "multitask_ddqn.py", *smoke, "--set", "augment=sepia", "--out", base / "bad_augment", background=True)
     yield r
     r.stop()
 
@@ -151,6 +154,11 @@ def test_bad_preset_override_is_one_clear_error(runs):
     assert res.returncode != 0 and "Traceback" not in res.stderr
     assert "error: preset 'smoke': crop_context must be in [0, 1], got 2.0" in res.stderr
     assert not (runs.base / "bad_value").exists()
+    # an augmentation by a name no class has: one line naming the value and the choices, nothing written
+    res = runs.result("bad_augment")
+    assert res.returncode != 0 and "Traceback" not in res.stderr
+    assert "error: augment must be one of ('none', 'photometric', 'photometric-lean'), got 'sepia'" in res.stderr
+    assert not (runs.base / "bad_augment").exists()
 
 
 def test_multitask_resume(runs):
@@ -160,6 +168,19 @@ def test_multitask_resume(runs):
     res = runs.ok("resume")
     second = check_training_run(runs.base / "multitask", 96)
     assert second["training"]["updates"] > first["training"]["updates"]
+    # every planned update ran, and Adam's learning rate is where each run's own plan puts its last update:
+    # the first run decays over its 48 frames' updates, the resumed one over the 96 frames' (to lr_end = 0.5)
+    from omnidrl.config import Config
+    from omnidrl.trainer import LinearDecay, planned_updates
+
+    for state in (first, second):
+        cfg, updates = Config.from_dict(state["config"]), state["training"]["updates"]
+        assert planned_updates(cfg) == updates and cfg.optim.lr_end == 0.5
+        decay = LinearDecay(round(0.25 * updates), updates, 0.5)
+        lr = state["training"]["state"]["optimizer"]["param_groups"][0]["lr"]
+        assert lr == pytest.approx(cfg.optim.lr * decay(updates)) and lr == pytest.approx(0.5 * cfg.optim.lr)
+        assert state["training"]["state"]["scheduler"]["last_epoch"] == updates
+    assert second["training"]["state"]["scheduler"]["lr_lambdas"][0]["total"] == second["training"]["updates"]
     # the first run's recording is kept; the resumed run records into a second segment
     assert (runs.base / "multitask" / "recording.rrd").stat().st_size > 0
     assert (runs.base / "multitask" / "recording-2.rrd").is_file()

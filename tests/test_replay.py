@@ -260,6 +260,11 @@ def test_lean_augment_keeps_the_interface():
     torch.set_rng_state(state)
     PhotometricAugment(1.0).augment(x.clone())
     assert not torch.equal(torch.rand(1), lean_draws)  # a different stream: runs with it are new runs
+    # crops of another shape (one image, or greyscale) are refused by both, naming the key
+    for bad in (torch.zeros(3, 20, 20, dtype=torch.uint8), torch.zeros(4, 1, 20, 20, dtype=torch.uint8)):
+        for cls in (LeanPhotometricAugment, PhotometricAugment):
+            with pytest.raises(ValueError, match=r"augmentation: 'pixels' must hold crops of shape \(n, 3, H, W\), got "):
+                cls(1.0)(TensorDict({"pixels": bad}, []))
 
 
 def _episodes(rewards, done, trailing=True):
