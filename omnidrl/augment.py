@@ -31,15 +31,13 @@ from typing import Callable, Sequence
 import torch
 from tensordict import TensorDictBase
 
-from .config import AugmentConfig
+from .config import AUGMENTATIONS, AugmentConfig
 
 __all__ = ["FlipHalf", "colour_transform", "ColourJitter", "PhotometricAugment", "LeanPhotometricAugment", "Compose",
            "make_augmentation", "AUGMENTATIONS"]
 
 # RGB -> YIQ (NTSC): Y is the luminance; a hue change turns the chroma plane (I, Q) about the Y axis
 _YIQ = torch.tensor([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]], dtype=torch.float64)
-
-AUGMENTATIONS = ("none", "photometric", "photometric-lean")
 
 
 class FlipHalf:
@@ -244,12 +242,12 @@ class LeanPhotometricAugment(PhotometricAugment):
         """Every key's crops augmented in one batch (each crop with its own draw), as uint8 again."""
         if self.strength == 0:
             return td
-        keys = [k for k in self.keys if k in td.keys(include_nested=True) and self._crops(td, k).shape[0] > 0]
-        if not keys:
+        crops = {k: self._crops(td, k) for k in self.keys if k in td.keys(include_nested=True)}
+        crops = {k: x for k, x in crops.items() if x.shape[0] > 0}
+        if not crops:
             return td
-        crops = [td.get(k) for k in keys]
-        out = self._augment_uint8(torch.cat(crops))
-        for key, part in zip(keys, out.split([c.shape[0] for c in crops])):
+        out = self._augment_uint8(torch.cat(list(crops.values())))
+        for key, part in zip(crops, out.split([x.shape[0] for x in crops.values()])):
             td.set(key, part.contiguous())
         return td
 
@@ -320,11 +318,8 @@ class Compose:
 
 
 def make_augmentation(config: AugmentConfig) -> PhotometricAugment | None:
-    """The augmentation ``config.augment`` names (None for ``"none"``)."""
+    """The augmentation ``config.augment`` names (None for ``"none"``; the config admits only
+    :data:`AUGMENTATIONS`)."""
     if config.augment == "none":
         return None
-    if config.augment == "photometric":
-        return PhotometricAugment(config.augment_strength)
-    if config.augment == "photometric-lean":
-        return LeanPhotometricAugment(config.augment_strength)
-    raise ValueError(f"augment must be one of {AUGMENTATIONS}, got {config.augment!r}")
+    return {"photometric": PhotometricAugment, "photometric-lean": LeanPhotometricAugment}[config.augment](config.augment_strength)

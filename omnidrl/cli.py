@@ -87,9 +87,6 @@ def parse_training_args(argv, parser: argparse.ArgumentParser) -> tuple[argparse
         if args.data is not None:
             overrides["data.dataset"] = args.data
         config = preset.replace(**overrides)
-        from .augment import make_augmentation
-
-        make_augmentation(config.augment)  # an unknown augmentation: one line now, before a run folder is written
     args.data = config.data.dataset
     return args, config
 

@@ -43,6 +43,7 @@ __all__ = [
     "ExpertConfig",
     "ClassifierConfig",
     "AugmentConfig",
+    "AUGMENTATIONS",
     "Config",
     "SECTIONS",
     "PRESETS",
@@ -154,10 +155,20 @@ class ClassifierConfig:
     cls_flip: bool = _f(False, "mirror a random half of those crops, left to right")
 
 
+# the augmentations omnidrl.augment.make_augmentation builds, by name
+AUGMENTATIONS = ("none", "photometric", "photometric-lean")
+
+
 @dataclass(frozen=True)
 class AugmentConfig:
     augment: str = _f("none", "augmentation of replayed crops: 'none', 'photometric' or 'photometric-lean' (see omnidrl.augment)")
     augment_strength: float = _f(1.0, "scale of the augmentation's ranges, in [0, 1]")
+
+    def __post_init__(self) -> None:
+        if self.augment not in AUGMENTATIONS:
+            raise ValueError(f"augment must be one of {AUGMENTATIONS}, got {self.augment!r}")
+        if not (math.isfinite(self.augment_strength) and 0 <= self.augment_strength <= 1):
+            raise ValueError(f"augment.augment_strength must be in [0, 1], got {self.augment_strength}")
 
 
 SECTIONS: dict[str, type] = {
