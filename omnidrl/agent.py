@@ -13,6 +13,7 @@ whichever recipe trained it.
 
 from __future__ import annotations
 
+import math
 import os
 from typing import Callable, Mapping
 
@@ -24,9 +25,20 @@ from torchrl.modules import QValueActor
 
 from .checkpoint import CheckpointError, build_network, load_checkpoint, save_checkpoint
 from .config import Config
-from .envs.base import BoxSearchEnv
+from .envs.base import TRIGGER, BoxSearchEnv
 
-__all__ = ["Agent", "observation_keys", "extra_dim", "ClassifierHead"]
+__all__ = ["Agent", "observation_keys", "extra_dim", "ClassifierHead", "check_trigger_bias"]
+
+
+def check_trigger_bias(trigger_bias) -> float:
+    """``trigger_bias`` as a float: a finite number, else a :class:`ValueError` naming it."""
+    try:
+        value = float(trigger_bias)
+    except (TypeError, ValueError):
+        raise ValueError(f"trigger_bias must be a number, got {trigger_bias!r}") from None
+    if not math.isfinite(value):
+        raise ValueError(f"trigger_bias must be a finite number, got {trigger_bias!r}")
+    return value
 
 
 def observation_keys(env: BoxSearchEnv) -> list[str]:
@@ -101,13 +113,16 @@ class Agent:
 
         return score
 
-    def greedy(self) -> Callable[[TensorDictBase], TensorDictBase]:
+    def greedy(self, trigger_bias: float = 0.0) -> Callable[[TensorDictBase], TensorDictBase]:
         """The :attr:`actor`'s greedy step as a plain function of a TensorDict: the network on the
         observation's entries, forbidden actions (``action_mask``) at the lowest float, the one-hot
         ``action`` of the highest value, ``action_value`` and ``chosen_action_value``, as TorchRL's
         ``QValueActor`` writes them (the same numbers, tested), without a TensorDict module's
-        per-call bookkeeping: what a detector calls for every step of its search."""
-        keys, mask_key, q_values = list(self.in_keys), self.action_mask_key, self.greedy_values()
+        per-call bookkeeping: what a detector calls for every step of its search.
+
+        ``trigger_bias`` (test time only): added to the trigger's value before the highest is
+        taken (see :meth:`greedy_values`); ``action_value`` holds the values with it."""
+        keys, mask_key, q_values = list(self.in_keys), self.action_mask_key, self.greedy_values(trigger_bias)
 
         def act(td: TensorDictBase) -> TensorDictBase:
             values = q_values(td)
@@ -120,14 +135,22 @@ class Agent:
         act.in_keys = keys + ([mask_key] if mask_key else [])  # what it reads, as a TensorDict module would say
         return act
 
-    def greedy_values(self) -> Callable[[Mapping[str, Tensor]], Tensor]:
+    def greedy_values(self, trigger_bias: float = 0.0) -> Callable[[Mapping[str, Tensor]], Tensor]:
         """The Q-values (n, 9) the greedy step picks from, as a plain function of the observation's entries (a
         dict of tensors or a TensorDict: :attr:`in_keys` and, with the no-undo rule, ``action_mask``), forbidden
-        actions at the lowest float: what :meth:`omnidrl.envs.BoxSearchEnv.search` calls."""
+        actions at the lowest float: what :meth:`omnidrl.envs.BoxSearchEnv.search` calls.
+
+        ``trigger_bias`` is added to the trigger's value (test time only; training's actor is
+        :attr:`actor`, unbiased): a positive bias ends a run where the agent rates stopping within
+        that much of its best move, so a search that has reached its person stops sooner (a run's
+        ``confidence`` then includes the bias). A :class:`ValueError` if it is not a finite number."""
         network, keys, mask_key = self.network, list(self.in_keys), self.action_mask_key
+        bias = check_trigger_bias(trigger_bias)
 
         def q_values(inputs: Mapping[str, Tensor]) -> Tensor:
             values = network(*(inputs.get(k) for k in keys))
+            if bias:
+                values = values + values.new_tensor([bias if a == TRIGGER else 0.0 for a in range(values.shape[-1])])
             if mask_key is not None:
                 values = torch.where(inputs.get(mask_key), values, torch.finfo(values.dtype).min)
             return values

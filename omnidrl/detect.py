@@ -372,20 +372,22 @@ class Detector:
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, camera, *, device: str | torch.device = "cpu",
                         max_steps: int | None = None, start_rings: str | tuple[float, ...] | None = "auto",
-                        **kwargs) -> "Detector":
+                        trigger_bias: float = 0.0, **kwargs) -> "Detector":
         """The agent of a training recipe's ``checkpoint.pt`` with its crop and episode settings
         (``max_steps``: another limit on each run's steps than the one it was trained with;
         ``start_rings``: the start distances, metres, of the rings of starts searched: ``"auto"``
-        :func:`detect_start_rings` of the agent's, None the agent's own).
+        :func:`detect_start_rings` of the agent's, None the agent's own; ``trigger_bias``: added to
+        the trigger's Q-value before each greedy choice, :meth:`omnidrl.agent.Agent.greedy_values`).
 
         Raises :class:`FileNotFoundError` for a missing file and :class:`ValueError` naming the
         file for one that is not a weights-only checkpoint, was trained on another environment,
         or whose network does not fit its own configuration.
         """
-        from .agent import Agent, checkpoint_config
+        from .agent import Agent, check_trigger_bias, checkpoint_config
         from .checkpoint import load_checkpoint
         from .envs.factory import env_options
 
+        trigger_bias = check_trigger_bias(trigger_bias)  # before the file is read
         state = load_checkpoint(path)
         kind = (state.get("run") or {}).get("env")
         if kind != "omni":
@@ -408,8 +410,8 @@ class Detector:
         agent, _ = Agent.load(path, probe, device=detector.device)
         agent.eval()
         # the actor's greedy step as a plain function (the same actions, without a TensorDict module's bookkeeping)
-        detector.policy, detector.scorer, detector.network = agent.greedy(), agent.scorer(), agent.network
-        detector.values = agent.greedy_values()  # the search then runs without TensorDicts (BoxSearchEnv.search)
+        detector.policy, detector.scorer, detector.network = agent.greedy(trigger_bias), agent.scorer(), agent.network
+        detector.values = agent.greedy_values(trigger_bias)  # the search then runs without TensorDicts (BoxSearchEnv.search)
         detector.config = {"run": state["run"], "config": state["config"], "network": state["network"]["class"]}
         return detector
 
@@ -469,7 +471,8 @@ class Detector:
         detector = cls.from_checkpoint(path, camera, device=device, max_steps=max_steps, refiner=refiner, verifier=verifier,
                                        verifier_weight=verifier_weight, **kwargs)
         detector.settings = {**{k: v if isinstance(v, (str, type(None))) else type(v).__name__ for k, v in settings.items()},
-                             "verifier_weight": verifier_weight, "max_steps": max_steps}
+                             "verifier_weight": verifier_weight, "max_steps": max_steps,
+                             "trigger_bias": float(kwargs.get("trigger_bias", 0.0))}
         return detector
 
     # ------------------------------------------------------------------ pieces

@@ -19,6 +19,7 @@ import argparse
 import dataclasses
 import hashlib
 import json
+import math
 import sys
 import time
 from itertools import islice
@@ -97,6 +98,9 @@ def parse_args(argv) -> argparse.Namespace:
     p.add_argument("--retry-timeouts", action="store_true",
                    help="a run that ran out of steps without triggering is refined (needs a refiner) and searched again "
                         "from its refined box; a trigger there proposes its box")
+    p.add_argument("--trigger-bias", type=float, default=0.0, metavar="D",
+                   help="add D to the trigger's Q-value before each greedy choice of the agent's search: a run ends where "
+                        "the agent rates stopping within D of its best move (0: the agent as trained)")
     p.add_argument("--verifier", default="auto", help="a box verifier (recipes/verify_boxes.py's verifier.pt, or a shipped "
                    "one's name) scoring every detection (after the refiner) with or in place of the agent's classifier; the "
                    "classifier still selects the starts. 'auto' (default): the shipped verifier of a shipped agent that has "
@@ -171,8 +175,11 @@ def parse_args(argv) -> argparse.Namespace:
     args.grid = None
     grid_given = [f"--grid-{n.replace('_', '-')}" for n, default in (("rings", list(GridProposals.rings)), ("per_ring", GridProposals.per_ring),
                   ("size", list(GridProposals.size)), ("iterations", GridProposals.iterations)) if getattr(args, f"grid_{n}") != default]
+    if not math.isfinite(args.trigger_bias):
+        p.error(f"--trigger-bias must be a finite number, got {args.trigger_bias}")
     search_given = [name for name, given in (("--accept-timeouts", args.accept_timeouts is not None),
-                                             ("--retry-timeouts", args.retry_timeouts)) if given]
+                                             ("--retry-timeouts", args.retry_timeouts),
+                                             ("--trigger-bias", args.trigger_bias != 0)) if given]
     if search_given and args.proposals == "grid":  # (the shipped agents' default) no run of the agent to apply them to
         p.error(f"{', '.join(search_given)} change the agent's runs: they need --proposals agent or both (now grid)")
     if grid_given and args.proposals == "agent":
@@ -273,7 +280,8 @@ def main(argv=None) -> dict:
                                         continue_on=args.continue_on, min_score=args.min_score, refiner=refiner, start_rings=args.start_rings,
                                         crop_backend=args.crop_backend, accept_timeouts=args.accept_timeouts,
                                         retry_timeouts=args.retry_timeouts, mirror=args.mirror, verifier=verifier,
-                                        verifier_weight=args.verifier_weight, proposals=args.proposals, grid=args.grid)
+                                        verifier_weight=args.verifier_weight, proposals=args.proposals, grid=args.grid,
+                                        trigger_bias=args.trigger_bias)
                      for c in search_cameras]
     except (FileNotFoundError, ValueError, CalibrationError) as exc:  # (CheckpointError is a ValueError)
         sys.exit(f"error: {exc}")
@@ -370,7 +378,7 @@ def main(argv=None) -> dict:
                "merge_iou": args.merge_iou, "select_threshold": args.select_threshold, "continue_score": args.continue_score,
                "continue_on": args.continue_on, "crop_backend": detectors[0].crop_backend, "mirror": args.mirror,
                "verifier": None if verifier is None else str(verifier.path), "verifier_weight": args.verifier_weight,
-               "proposals": args.proposals, "grid": None if args.grid is None else dataclasses.asdict(args.grid)}
+               "trigger_bias": args.trigger_bias, "proposals": args.proposals, "grid": None if args.grid is None else dataclasses.asdict(args.grid)}
     if truth is not None and done:
         scored = multi_person_metrics(results, scored_truth, result_iou, iou_threshold=0.5)
         metrics.update(scored)

@@ -10,6 +10,7 @@ episode to ``--out`` (default: beside the checkpoint, or ``logs/eval-oracle``).
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -60,9 +61,16 @@ def main(argv=None) -> dict:
     p.add_argument("--retry-timeouts", action="store_true",
                    help="beyond the paper's protocol: a run that ran out of steps is refined (needs --refiner) and searched "
                         "again from its refined box with the same step limit; a trigger there is the detection")
+    p.add_argument("--trigger-bias", type=float, default=0.0, metavar="D",
+                   help="beyond the paper's protocol: add D to the trigger's Q-value before the greedy action is taken, so "
+                        "a run ends where the agent rates stopping within D of its best move (0: the agent as trained)")
     p.add_argument("--rerun-spawn", action="store_true")
     p.add_argument("--rerun-connect", default=None, metavar="URL")
     args = p.parse_args(argv)
+    if not math.isfinite(args.trigger_bias):
+        p.error(f"--trigger-bias must be a finite number, got {args.trigger_bias}")
+    if args.trigger_bias and not args.checkpoint:
+        p.error("--trigger-bias changes a trained agent's greedy choice: it needs --checkpoint")
     if args.refine_iterations is not None and args.refine_iterations < 1:
         p.error("--refine-iterations must be >= 1")
     if args.refine_mirror and not args.refiner:
@@ -120,7 +128,8 @@ def main(argv=None) -> dict:
         with user_errors():
             agent, _ = Agent.load(args.checkpoint, env, device=args.device)
         agent.eval()
-        policy, scorer = agent.actor, agent.scorer()
+        # TorchRL's greedy actor, or with a trigger bias the same greedy step on the biased values
+        policy, scorer = (agent.greedy(args.trigger_bias) if args.trigger_bias else agent.actor), agent.scorer()
         train_steps = (state.get("training") or {}).get("frames", 0)
     else:
         policy = GreedyIoUPolicy(env)
@@ -148,6 +157,8 @@ def main(argv=None) -> dict:
         name += f" (time-outs accepted at P >= {args.accept_timeouts:g})"
     if args.retry_timeouts:
         name += " (time-outs searched again)"
+    if args.trigger_bias:
+        name += f" (trigger bias {args.trigger_bias:g})"
 
     threshold = 1e-6 if state is None else 0.5
     with torch.no_grad():
@@ -160,7 +171,8 @@ def main(argv=None) -> dict:
     write_json(out / ("metrics.json" if state is None else "eval_metrics.json"),
                {"method": name, "data": data, "split": args.split, "min_people": args.min_people, "overrides": overrides,
                 "refiner": args.refiner, "accept_timeouts": args.accept_timeouts,
-                "retry_timeouts": args.retry_timeouts, "refine_mirror": args.refine_mirror, **metrics})
+                "retry_timeouts": args.retry_timeouts, "refine_mirror": args.refine_mirror,
+                "trigger_bias": args.trigger_bias, **metrics})
     print(format_paper_table({name: metrics}))
     extra = {k: round(metrics[k], 4) for k in ("rmse_rho", "rmse_beta", "std_rho", "std_beta", "detections_per_s") if k in metrics}
     print(extra)

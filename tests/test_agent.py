@@ -23,7 +23,7 @@ from omnidrl.agent import Agent, extra_dim
 from omnidrl.augment import FlipHalf
 from omnidrl.camera import UnifiedCamera, look_down_pose
 from omnidrl.config import Config, get_preset
-from omnidrl.envs import NUM_ACTIONS, OmniDetectionEnv
+from omnidrl.envs import NUM_ACTIONS, TRIGGER, OmniDetectionEnv
 from omnidrl.io import write_json
 from omnidrl.modules import BoltzmannExploration, DQNNet, MultiTaskNet
 from omnidrl.objectives import ClassificationLoss, ExpertMarginLoss, dqn_loss_with_values, pedestrian_labels
@@ -756,6 +756,32 @@ def test_greedy_step_is_the_actors(env, no_undo):
     with torch.no_grad():
         probs = agent.scorer()(td)
         assert torch.allclose(probs, torch.softmax(net.classify(td["pixels"]), -1)[:, 1]) and probs.shape == (4,)
+
+
+def test_trigger_bias_adds_to_the_triggers_value_only(env):
+    """Agent.greedy_values(d) is the network's values with d added to the trigger's alone; the greedy step then
+    triggers exactly where the trigger's value is within d of the best move's (values set by hand); a bias that is
+    not a finite number is refused by name."""
+    class Fixed(torch.nn.Module):  # trigger 1.0, the best move 1.3 (action 2), the rest lower
+        def forward(self, pixels, *extras):
+            q = torch.linspace(-1.0, 0.0, NUM_ACTIONS).expand(pixels.shape[0], -1).clone()
+            q[:, 2], q[:, TRIGGER] = 1.3, 1.0
+            return q
+
+    e = OmniDetectionEnv(env.camera, env.data_images, env.data_boxes, torch.ones(2, 1, dtype=torch.bool), num_envs=4,
+                         crop_size=48, history_length=2, box_features=True, seed=0)
+    td = e.reset()
+    agent = Agent(Fixed(), e)
+    plain, biased = agent.greedy_values()(td), agent.greedy_values(0.25)(td)
+    diff = biased - plain
+    assert torch.allclose(diff[:, TRIGGER], torch.full((4,), 0.25))
+    assert torch.equal(diff[:, [a for a in range(NUM_ACTIONS) if a != TRIGGER]], torch.zeros(4, NUM_ACTIONS - 1))
+    for bias, want in ((0.0, 2), (0.25, 2), (0.35, TRIGGER), (-5.0, 2)):  # 1.0 + bias against 1.3
+        action = agent.greedy(bias)(td.clone())["action"]
+        assert torch.equal(action.argmax(-1), torch.full((4,), want)) and torch.equal(action.sum(-1), torch.ones(4, dtype=action.dtype)), bias
+    for bad in (float("nan"), float("inf"), "high", None):
+        with pytest.raises(ValueError, match="trigger_bias"):
+            agent.greedy_values(bad)
 
 
 def _search_env(cam, images, gt, no_undo, **kwargs):

@@ -660,6 +660,16 @@ def test_detect_max_steps_caps_every_run(workspace, cam):
     assert 0 < det.net_evals <= 6 + 6 * 3 + 6  # start scores, at most 3 steps of 6 runs, the proposals' scores
     with pytest.raises(ValueError, match="max_steps must be a positive integer"):
         Detector.from_checkpoint(workspace / "multitask-omni.pt", cam, max_steps=0)
+    # a trigger bias above any value: every run triggers at its first step (the starts' scores, one step of each run
+    # selected, the proposals' scores), where the unbiased agent's runs took more
+    unbiased = det.net_evals
+    det = Detector.from_checkpoint(workspace / "multitask-omni.pt", cam, max_steps=3, rounds=1, trigger_bias=1e6)
+    k = det._env(torch.zeros(1, 3, SIZE, SIZE, dtype=torch.uint8)).num_starts
+    found = det.detect(torch.stack([painted(cam, PEOPLE)]))
+    assert 0 < det.net_evals <= 3 * k and det.net_evals < unbiased and len(found[0]) >= 1
+    for bad in (float("nan"), "big"):
+        with pytest.raises(ValueError, match="trigger_bias must be a"):
+            Detector.from_checkpoint(workspace / "multitask-omni.pt", cam, trigger_bias=bad)
     out = workspace / "out-steps"
     m = run_detect("--checkpoint", workspace / "multitask-omni.pt", "--input", workspace / "frames", "--calibration",
                    workspace / "calibration.yaml", "--out", out, "--max-steps", 5)

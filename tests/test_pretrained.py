@@ -379,7 +379,7 @@ def test_detect_with_the_shipped_ceiling_agent_uses_its_settings_unless_told_oth
     weighed = recipe.main(base + ["--out", str(tmp_path / "weighed"), "--verifier-weight", "0.6", "--images", "1"])
     assert weighed["verifier_weight"] == 0.6 and weighed["verifier"] == str(pretrained_path(entry["verifier"]))
     capsys.readouterr()
-    for search_only in (["--accept-timeouts", "0.5"], ["--retry-timeouts"]):  # options of a search it does not run
+    for search_only in (["--accept-timeouts", "0.5"], ["--retry-timeouts"], ["--trigger-bias", "0.4"]):  # a search it does not run
         with pytest.raises(SystemExit):
             recipe.main(base + ["--out", str(tmp_path / "bad")] + search_only)
         assert f"{search_only[0]} change the agent's runs: they need --proposals agent or both" in capsys.readouterr().err

@@ -93,6 +93,8 @@ def runs(tmp_path_factory, write_tiny_dataset):
     r.start("bad_set", "multitask_ddqn.py", *smoke, "--set", "lr=fast", "--out", base / "bad_set", background=True)
     r.start("bad_value", "multitask_ddqn.py", *smoke, "--set", "crop_context=2", "--out", base / "bad_value", background=True)
     r.start("bad_augment", "multitask_ddqn.py", *smoke, "--set", "augment=sepia", "--out", base / "bad_augment", background=True)
+    r.start("bad_bias", "evaluate.py", "--checkpoint", garbage, "--trigger-bias", "nan", "--out", base / "bad_bias", background=True)
+    r.start("oracle_bias", "evaluate.py", "--policy", "oracle", "--trigger-bias", "0.5", "--out", base / "oracle_bias", background=True)
     yield r
     r.stop()
 
@@ -129,6 +131,9 @@ def start_dependents(runs) -> None:
     runs.start("evaluate", "evaluate.py", "--checkpoint", runs.base / "frozen" / "checkpoint.pt", "--no-record", background=True)
     runs.start("evaluate_accept", "evaluate.py", "--checkpoint", runs.base / "frozen" / "checkpoint.pt", "--no-record",
                "--set", "max_steps=1", "--accept-timeouts", "0", "--out", runs.base / "accept", background=True)
+    for name, bias in (("always", "1e6"), ("never", "-1e6")):  # the trigger always, or never, the greedy choice
+        runs.start(f"evaluate_{name}", "evaluate.py", "--checkpoint", runs.base / "frozen" / "checkpoint.pt", "--no-record",
+                   "--set", "max_steps=2", f"--trigger-bias={bias}", "--out", runs.base / name, background=True)
     runs.start("resume", "multitask_ddqn.py", "--preset", "smoke", "--data", runs.data, "--frames", 96, "--out", out, "--resume", *OVERRIDES)
 
 
@@ -232,6 +237,25 @@ def test_evaluate_checkpoint(runs):
     accept = json.loads((runs.base / "accept" / "eval_metrics.json").read_text())
     assert accept["accept_timeouts"] == 0.0 and accept["detections"] == 1 and accept["avg_steps"] == 1.0
     assert accept["accepted_detections"] in (0.0, 1.0) and "time-outs accepted at P >= 0" in res.stdout
+
+
+def test_evaluate_with_a_trigger_bias(runs):
+    """A bias far above any Q-value makes every run trigger at its first step (the image's first run is its
+    detection, one step); far below, no run ever triggers (no detection; every run selected takes its two steps)."""
+    start_dependents(runs)
+    res = runs.ok("evaluate_always")
+    always = json.loads((runs.base / "always" / "eval_metrics.json").read_text())
+    assert always["trigger_bias"] == 1e6 and always["detections"] == 1 and always["avg_steps"] == 1.0
+    assert "trigger bias 1e+06" in res.stdout
+    runs.ok("evaluate_never")
+    never = json.loads((runs.base / "never" / "eval_metrics.json").read_text())
+    assert never["detections"] == 0 and never["correct_pct"] == 0.0
+    assert never["avg_steps"] >= 2 and never["avg_steps"] % 2 == 0
+    for name, message in (("bad_bias", "--trigger-bias must be a finite number, got nan"),
+                          ("oracle_bias", "--trigger-bias changes a trained agent's greedy choice: it needs --checkpoint")):
+        res = runs.result(name)
+        assert res.returncode != 0 and "Traceback" not in res.stderr and message in res.stderr, (name, res.stderr[-500:])
+    assert not (runs.base / "bad_bias").exists() and not (runs.base / "oracle_bias").exists()
 
 
 def test_evaluate_oracle(runs):
