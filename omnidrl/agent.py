@@ -149,8 +149,9 @@ class Agent:
 
         def q_values(inputs: Mapping[str, Tensor]) -> Tensor:
             values = network(*(inputs.get(k) for k in keys))
-            if bias:
-                values = values + values.new_tensor([bias if a == TRIGGER else 0.0 for a in range(values.shape[-1])])
+            if bias:  # on a copy: the network's own output stays as it gave it
+                values = values.clone()
+                values[..., TRIGGER] += bias
             if mask_key is not None:
                 values = torch.where(inputs.get(mask_key), values, torch.finfo(values.dtype).min)
             return values
