@@ -18,6 +18,7 @@ import torch
 
 from .checkpoint import CheckpointError
 from .config import PRESETS, Config, add_config_arguments, config_from_arguments, get_preset, parse_overrides
+from .memory import reuse_freed_memory
 
 __all__ = ["training_parser", "parse_training_args", "user_errors", "load_splits", "load_split", "run_info", "default_out"]
 
@@ -69,12 +70,15 @@ def training_parser(description: str, *, default_preset: str = "quick", unwarp: 
 
 
 def parse_training_args(argv, parser: argparse.ArgumentParser) -> tuple[argparse.Namespace, Config]:
-    """Parse, set torch's threads, and build the config (preset, then shorthands, ``--section.field``, ``--set``)."""
+    """Parse, set torch's threads (and :func:`~omnidrl.memory.reuse_freed_memory`), and build the config (preset,
+    then shorthands, ``--section.field``, ``--set``)."""
     args = parser.parse_args(argv)
     if args.threads < 0 or args.workers < 1 or args.rerun_every < 1 or args.eval_images < 0:
         parser.error("--threads and --eval-images must be >= 0, --workers and --rerun-every >= 1")
     if args.threads:
         torch.set_num_threads(args.threads)
+    with user_errors():
+        reuse_freed_memory()
     with user_errors():
         preset = get_preset(args.preset)
         overrides = {k: v for k, v in (("train.total_frames", args.frames), ("expert.demo_frames", args.demos),

@@ -36,6 +36,7 @@ from omnidrl.detect import (DETECT_BATCH, DETECT_MAX_STEPS, Detector, FrameError
 from omnidrl.evaluation import multi_person_metrics
 from omnidrl.geometry import box_iou
 from omnidrl.logging import RerunLogger, detection_blueprint
+from omnidrl.memory import reuse_freed_memory
 from omnidrl.ocam import load_camera
 from omnidrl.pretrained import DEFAULT_AGENT, PRETRAINED, detect_settings, load_refiner, load_verifier, resolve_checkpoint, shipped_name
 from omnidrl.rbox import load_rbox_annotations, score_against_rboxes
@@ -238,6 +239,8 @@ def resize(frame: torch.Tensor, camera) -> torch.Tensor:
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    with user_errors():  # freed tensors' memory is kept for the next ones (omnidrl.memory)
+        reuse_freed_memory()
     args.device = resolve_device(args.device)
     if args.threads:
         set_threads(args.threads)

@@ -27,6 +27,7 @@ from omnidrl.envs import GreedyIoUPolicy, first_images, make_env
 from omnidrl.evaluation import evaluate, format_paper_table
 from omnidrl.io import write_json
 from omnidrl.logging import RerunLogger
+from omnidrl.memory import reuse_freed_memory
 
 
 def main(argv=None) -> dict:
@@ -67,6 +68,8 @@ def main(argv=None) -> dict:
     p.add_argument("--rerun-spawn", action="store_true")
     p.add_argument("--rerun-connect", default=None, metavar="URL")
     args = p.parse_args(argv)
+    with user_errors():  # freed tensors' memory is kept for the next ones (omnidrl.memory)
+        reuse_freed_memory()
     if not math.isfinite(args.trigger_bias):
         p.error(f"--trigger-bias must be a finite number, got {args.trigger_bias}")
     if args.trigger_bias and not args.checkpoint:

@@ -26,6 +26,7 @@ from omnidrl.config import get_preset
 from omnidrl.envs import make_env
 from omnidrl.evaluation import box_scores
 from omnidrl.io import write_json
+from omnidrl.memory import reuse_freed_memory
 from omnidrl.pretrained import resolve_checkpoint
 from omnidrl.run import check_writable_folder
 from omnidrl.verify import BoxVerifier, Verifier, VerifySettings, make_verify_samples, roc_auc, train_verifier
@@ -51,6 +52,8 @@ def main(argv=None) -> dict:
     p.add_argument("--overwrite", action="store_true", help="replace a finished run in --out")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
+    with user_errors():  # freed tensors' memory is kept for the next ones (omnidrl.memory)
+        reuse_freed_memory()
     if min(args.samples, args.updates, args.batch_size, args.test_samples) < 1 or args.lr <= 0:
         p.error("--samples, --updates, --test-samples and --batch-size must be >= 1 and --lr > 0")
     if args.crop_size < 36 or not 0 <= args.context <= 1:

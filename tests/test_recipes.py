@@ -36,9 +36,10 @@ class Runs:
         self.procs: dict[str, subprocess.Popen] = {}
         self.results: dict[str, subprocess.CompletedProcess] = {}
 
-    def start(self, name: str, script: str, *args, background: bool = False) -> None:
-        """Run ``recipes/script args``; ``background`` runs yield the CPU to the others (nice 10)."""
-        env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    def start(self, name: str, script: str, *args, background: bool = False, env: dict | None = None) -> None:
+        """Run ``recipes/script args`` (``env``: variables added to the environment); ``background`` runs yield the
+        CPU to the others (nice 10)."""
+        env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONUNBUFFERED="1", **(env or {}))
         cmd = [sys.executable, str(RECIPES / script), *map(str, args)]
         nice = (lambda: os.nice(10)) if background and hasattr(os, "nice") else None
         self.procs[name] = subprocess.Popen(cmd, cwd=self.cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -91,6 +92,11 @@ def runs(tmp_path_factory, write_tiny_dataset):
     garbage.write_bytes(b"this is not a checkpoint")
     r.start("bad_checkpoint", "evaluate.py", "--checkpoint", garbage, "--out", base / "garbage", background=True)
     r.start("bad_set", "multitask_ddqn.py", *smoke, "--set", "lr=fast", "--out", base / "bad_set", background=True)
+    # the multitask run again with glibc's allocator as it comes (omnidrl.memory): the same numbers, to the bit
+    r.start("multitask_malloc", "multitask_ddqn.py", *smoke, "--frames", 48, "--out", base / "multitask_malloc", *OVERRIDES,
+            background=True, env={"OMNIDRL_MALLOC": "default"})
+    r.start("bad_malloc", "multitask_ddqn.py", *smoke, "--out", base / "bad_malloc", background=True,
+            env={"OMNIDRL_MALLOC": "jemalloc"})
     r.start("bad_value", "multitask_ddqn.py", *smoke, "--set", "crop_context=2", "--out", base / "bad_value", background=True)
     r.start("bad_augment", "multitask_ddqn.py", *smoke, "--set", "augment=sepia", "--out", base / "bad_augment", background=True)
     r.start("bad_bias", "evaluate.py", "--checkpoint", garbage, "--trigger-bias", "nan", "--out", base / "bad_bias", background=True)
@@ -147,6 +153,29 @@ def test_multitask_smoke(runs):
     assert config["classifier"]["cls_start_crops"] == 12 and config["expert"]["expert_trigger_iou"] == 0.75
     assert config["classifier"]["cls_flip"] is True and config["env"]["no_undo"] is True
     assert config["env"]["reward_iou"] == 0.7
+
+
+def tensors(tree, prefix=""):
+    """The tensors of a checkpoint's nested dicts and lists by their path."""
+    if isinstance(tree, torch.Tensor):
+        return {prefix: tree}
+    items = tree.items() if isinstance(tree, dict) else enumerate(tree) if isinstance(tree, (list, tuple)) else ()
+    return {k: v for key, value in items for k, v in tensors(value, f"{prefix}/{key}").items()}
+
+
+def test_the_allocator_setting_leaves_training_bit_identical(runs):
+    start_dependents(runs)
+    runs.ok("multitask_malloc")
+    state = check_training_run(runs.base / "multitask_malloc", 48)
+    ours, theirs = tensors(runs.first_state), tensors(state)
+    assert ours.keys() == theirs.keys() and any("/network/state_dict/" in k for k in ours)
+    different = [k for k in ours if ours[k].shape != theirs[k].shape or not torch.equal(ours[k], theirs[k])]
+    assert not different, different
+    assert runs.first_state["training"]["updates"] == state["training"]["updates"] > 0
+    res = runs.result("bad_malloc")  # a value the setting does not know: one line naming it, nothing written
+    assert res.returncode == 1 and "Traceback" not in res.stderr
+    assert "error: OMNIDRL_MALLOC must be 'reuse' or 'default', got 'jemalloc'" in res.stderr
+    assert not (runs.base / "bad_malloc").exists()
 
 
 def test_bad_preset_override_is_one_clear_error(runs):
