@@ -78,8 +78,7 @@ def parse_training_args(argv, parser: argparse.ArgumentParser) -> tuple[argparse
     if args.threads:
         torch.set_num_threads(args.threads)
     with user_errors():
-        reuse_freed_memory()
-    with user_errors():
+        reuse_freed_memory()  # freed tensors' memory kept for the next ones
         preset = get_preset(args.preset)
         overrides = {k: v for k, v in (("train.total_frames", args.frames), ("expert.demo_frames", args.demos),
                                        ("loss.expert_margin", args.margin), ("expert.pretrain_updates", args.pretrain),
