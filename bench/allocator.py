@@ -12,7 +12,7 @@ second while collecting and the training seconds; from the kernel, the run's min
 faults (``getrusage`` of the finished child, start-up included); and whether its checkpoint's tensors equal
 those of the first run (they should: the setting changes no arithmetic). Prints a Markdown
 table and writes it with the raw numbers to ``--out``. Run it alone: the two settings'
-difference is a fifth of an update, less than a second job beside it takes.
+difference (about 5 % of an update here) is less than a second job beside it takes.
 """
 
 from __future__ import annotations
@@ -29,15 +29,10 @@ from pathlib import Path
 
 import torch
 
+from omnidrl.checkpoint import state_tensors
+
 REPO = Path(__file__).resolve().parents[1]
 SETTINGS = {"as it comes": "default", "freed memory kept": "reuse"}
-
-
-def tensors(tree, prefix=""):
-    if isinstance(tree, torch.Tensor):
-        return {prefix: tree}
-    items = tree.items() if isinstance(tree, dict) else enumerate(tree) if isinstance(tree, (list, tuple)) else ()
-    return {k: v for key, value in items for k, v in tensors(value, f"{prefix}/{key}").items()}
 
 
 def main(argv=None) -> None:
@@ -66,7 +61,7 @@ def main(argv=None) -> None:
                            stdout=subprocess.DEVNULL)
             faults = resource.getrusage(resource.RUSAGE_CHILDREN).ru_minflt - faults
             m = json.loads((run / "metrics.json").read_text())
-            state = tensors(torch.load(run / "checkpoint.pt", map_location="cpu", weights_only=True))
+            state = state_tensors(torch.load(run / "checkpoint.pt", map_location="cpu", weights_only=True))
             first = first or state
             same = first.keys() == state.keys() and all(torch.equal(first[k], state[k]) for k in first)
             rows.append({"setting": label, "repeat": repeat, "updates": m["updates"], "updates_per_s": m["updates_per_s"],

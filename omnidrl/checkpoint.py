@@ -59,6 +59,7 @@ __all__ = [
     "build_network",
     "save_checkpoint",
     "load_checkpoint",
+    "state_tensors",
     "rng_state",
     "set_rng_state",
     "seed_everything",
@@ -243,6 +244,15 @@ def _torch_load(path: Path, legacy: bool):
         return torch.load(path, map_location="cpu", weights_only=True)
     with torch.serialization.safe_globals(_numpy_globals()):
         return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def state_tensors(tree: Any, prefix: str = "") -> dict[str, torch.Tensor]:
+    """The tensors of a checkpoint's state (nested dicts and lists) by their path, e.g.
+    ``"/network/state_dict/trunk.0.weight"``: two runs' states compare key by key."""
+    if isinstance(tree, torch.Tensor):
+        return {prefix: tree}
+    items = tree.items() if isinstance(tree, dict) else enumerate(tree) if isinstance(tree, (list, tuple)) else ()
+    return {k: v for key, value in items for k, v in state_tensors(value, f"{prefix}/{key}").items()}
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:

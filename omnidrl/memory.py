@@ -9,8 +9,9 @@ on the 2-core CPU the main job was timed on, two thirds fewer minor faults and a
 more updates a second (``bench/allocator.py``). The arithmetic is the same (torch aligns every block the
 same way), so a run's numbers do not change; only its time does.
 
-:func:`reuse_freed_memory` is called by the recipes' argument parsing
-(:func:`omnidrl.cli.parse_training_args`, ``recipes/evaluate.py``, ``recipes/detect.py``).
+:func:`reuse_freed_memory` is called by the recipes once their arguments are parsed
+(:func:`omnidrl.cli.parse_training_args` for the training recipes, and ``evaluate.py``,
+``detect.py``, ``refine_boxes.py``, ``verify_boxes.py``).
 It leaves the allocator alone where glibc is not the C library, and where the user set
 glibc's own ``MALLOC_MMAP_THRESHOLD_``, ``MALLOC_TRIM_THRESHOLD_`` or ``MALLOC_TOP_PAD_``,
 or ``OMNIDRL_MALLOC=default`` (the allocator as it comes).

@@ -17,6 +17,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from omnidrl.checkpoint import state_tensors
+
 
 REPO = Path(__file__).resolve().parents[1]
 RECIPES = REPO / "recipes"
@@ -155,19 +157,11 @@ def test_multitask_smoke(runs):
     assert config["env"]["reward_iou"] == 0.7
 
 
-def tensors(tree, prefix=""):
-    """The tensors of a checkpoint's nested dicts and lists by their path."""
-    if isinstance(tree, torch.Tensor):
-        return {prefix: tree}
-    items = tree.items() if isinstance(tree, dict) else enumerate(tree) if isinstance(tree, (list, tuple)) else ()
-    return {k: v for key, value in items for k, v in tensors(value, f"{prefix}/{key}").items()}
-
-
 def test_the_allocator_setting_leaves_training_bit_identical(runs):
     start_dependents(runs)
     runs.ok("multitask_malloc")
     state = check_training_run(runs.base / "multitask_malloc", 48)
-    ours, theirs = tensors(runs.first_state), tensors(state)
+    ours, theirs = state_tensors(runs.first_state), state_tensors(state)
     assert ours.keys() == theirs.keys() and any("/network/state_dict/" in k for k in ours)
     different = [k for k in ours if ours[k].shape != theirs[k].shape or not torch.equal(ours[k], theirs[k])]
     assert not different, different
